@@ -1,0 +1,54 @@
+"""The `activescrew` command line: one entry point, one subcommand per capability.
+
+Each subcommand lives in the package that owns it, in a ``commands`` module exposing
+``configure_<name>(parser)`` and ``run_<name>(args) -> int``. Command modules import their
+heavy dependencies (torch, mujoco, pyrealsense2) inside ``run_*`` so that ``--help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from activescrew import __version__
+
+# (subcommand, owning module, one-line help). Order is the order shown in --help.
+COMMANDS: list[tuple[str, str, str]] = [
+    ("demo", "activescrew.active.commands", "run the active loop in simulation and write an HTML report"),
+    ("geometry-demo", "activescrew.geometry.commands", "fit a plane to a synthetic D435-like depth patch"),
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="activescrew",
+        description="Active screw detection for EV battery disassembly.",
+    )
+    parser.add_argument("--version", action="version", version=f"activescrew {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module_name, help_text in COMMANDS:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            continue  # that capability is not part of this build yet
+        sub = subparsers.add_parser(name, help=help_text, description=help_text)
+        getattr(module, f"configure_{name.replace('-', '_')}")(sub)
+        sub.set_defaults(_run=getattr(module, f"run_{name.replace('-', '_')}"))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "_run", None) is None:
+        parser.print_help()
+        return 2
+    return int(args._run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

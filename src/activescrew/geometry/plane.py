@@ -1,0 +1,358 @@
+"""Plane fitting for surface normals: total least squares (paper Eq. 4-26) and RANSAC (Algorithm 1).
+
+A plane is ``normal . p = d`` with a unit normal oriented toward the observing camera's origin
+(CONVENTIONS.md). Points are [N, 3] in metres, usually in the camera frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+# Hypotheses scored per numpy call in RANSAC: big enough to amortise Python overhead, small enough
+# that the [N, batch] distance matrix stays in cache for the usual 1-10k background points.
+_HYPOTHESES_PER_BATCH = 64
+_FIRST_BATCH = 8
+_SCORING_POINTS = 2048
+_MAX_REFINE_ROUNDS = 20
+
+
+class PlaneFitError(ValueError):
+    """The points do not determine a plane; the message says why."""
+
+
+@dataclass(frozen=True)
+class PlaneFit:
+    """A fitted plane ``normal . p = d``."""
+
+    normal: FloatArray  # [3] unit normal, oriented toward the camera origin (0, 0, 0) of the points' frame
+    point: FloatArray  # [3] a point on the plane (the inliers' centroid projected onto it), m
+    inliers: BoolArray  # [N] True for the points within the threshold of the final plane
+    iterations: int  # RANSAC hypotheses evaluated (0 for a plain TLS fit)
+    rms_m: float  # RMS point-to-plane distance of the inliers, m
+
+    @property
+    def offset_m(self) -> float:
+        """d in ``normal . p = d``, m (positive: the origin lies on the normal's side)."""
+        return float(self.normal @ self.point)
+
+    def distances(self, points: ArrayLike) -> FloatArray:
+        """Signed point-to-plane distances [N], m (positive toward the camera)."""
+        return np.asarray(points, dtype=float) @ self.normal - self.offset_m
+
+
+def _validate_points(points: ArrayLike, minimum: int) -> FloatArray:
+    p = np.asarray(points, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise PlaneFitError(f"points must have shape [N, 3], got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        bad = int(np.count_nonzero(~np.all(np.isfinite(p), axis=1)))
+        raise PlaneFitError(f"{bad} of {len(p)} points contain NaN or inf; drop invalid depth first")
+    if len(p) < minimum:
+        raise PlaneFitError(f"need at least {minimum} points to fit a plane, got {len(p)}")
+    return p
+
+
+def _orient_toward_origin(normal: FloatArray, point: FloatArray) -> FloatArray:
+    # The origin is the camera centre for camera-frame points: n . (0 - p) > 0.
+    return -normal if float(normal @ point) > 0 else normal
+
+
+def _tls_normal(p: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Smallest right-singular vector of the centred points; returns (normal, centroid, singular values)."""
+    centroid = p.mean(axis=0)
+    _, s, vt = np.linalg.svd(p - centroid, full_matrices=False)
+    return vt[-1], centroid, s
+
+
+def _check_spread(s: FloatArray, scale: float, n_points: int) -> None:
+    if s[0] <= 1e-12 * max(scale, 1.0):
+        raise PlaneFitError(f"all {n_points} points are identical; a plane needs spread in two directions")
+    if s[1] <= 1e-7 * s[0]:
+        raise PlaneFitError(f"the {n_points} points are collinear; a plane needs spread in two directions")
+
+
+def fit_plane_tls(points: ArrayLike) -> PlaneFit:
+    """Total-least-squares plane through all points (SVD of the centred points, paper Eq. 4-26).
+
+    Minimises the sum of squared orthogonal distances. Raises PlaneFitError on fewer than 3 points,
+    identical or collinear points, NaN or inf.
+    """
+    p = _validate_points(points, 3)
+    normal, centroid, s = _tls_normal(p)
+    _check_spread(s, float(np.abs(p).max()), len(p))
+    normal = _orient_toward_origin(normal, centroid)
+    residuals = (p - centroid) @ normal
+    return PlaneFit(
+        normal=normal,
+        point=centroid,
+        inliers=np.ones(len(p), dtype=bool),
+        iterations=0,
+        rms_m=float(np.sqrt(np.mean(residuals**2))),
+    )
+
+
+def fit_plane_inverse_depth(points: ArrayLike) -> PlaneFit:
+    """Plane fit that models depth-camera noise along the viewing ray.
+
+    For a plane ``n . p = d`` seen from the origin, inverse depth is linear in the ray direction:
+    ``1/z = (n_x x/z + n_y y/z + n_z) / d``. The ray (x/z, y/z) of a pixel is noise-free and stereo
+    depth noise grows as z^2, so the noise of 1/z is nearly constant: ordinary least squares on 1/z
+    is the maximum-likelihood fit, which reaches the noise floor where orthogonal (TLS) fitting
+    does not. Needs camera-frame points with z > 0.
+    """
+    p = _validate_points(points, 3)
+    z = p[:, 2]
+    if np.any(z <= 0):
+        raise PlaneFitError("inverse-depth fit needs camera-frame points in front of the camera (z > 0)")
+    design = np.column_stack([p[:, 0] / z, p[:, 1] / z, np.ones(len(p))])  # [N, 3]
+    gram = design.T @ design  # [3, 3]
+    if np.linalg.cond(gram) > 1e14:
+        raise PlaneFitError(f"the {len(p)} points are collinear along their viewing rays")
+    coeffs = np.linalg.solve(gram, design.T @ (1.0 / z))
+    scale = float(np.linalg.norm(coeffs))
+    if not np.isfinite(scale) or scale < 1e-12:
+        raise PlaneFitError("inverse-depth fit passes through the camera centre")
+    normal = coeffs / scale
+    offset = 1.0 / scale
+    centroid = p.mean(axis=0)
+    point = centroid - (centroid @ normal - offset) * normal
+    normal_oriented = _orient_toward_origin(normal, point)
+    residuals = (p - point) @ normal_oriented
+    return PlaneFit(normal_oriented, point, np.ones(len(p), dtype=bool), 0, float(np.sqrt(np.mean(residuals**2))))
+
+
+def _sample_planes(
+    p: FloatArray, rng: np.random.Generator, count: int, sample_size: int, scale: float
+) -> tuple[FloatArray, FloatArray]:
+    """Fit ``count`` planes to random subsets of ``sample_size`` points; returns normals [H, 3], offsets [H].
+
+    Degenerate subsets (repeated or collinear points) get a zero normal and are never chosen; ``scale``
+    is the points' magnitude (m) that the degeneracy test is relative to.
+    """
+    idx = rng.integers(0, len(p), size=(count, sample_size))
+    subsets = p[idx]  # [H, n, 3]
+    if sample_size == 3:
+        a = subsets[:, 1] - subsets[:, 0]  # [H, 3]
+        b = subsets[:, 2] - subsets[:, 0]
+        normals = np.column_stack(
+            [
+                a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+                a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
+            ]
+        )  # [H, 3], a x b without np.cross's overhead
+        centroids = subsets.mean(axis=1)
+    else:
+        centroids = subsets.mean(axis=1)
+        centred = subsets - centroids[:, None, :]
+        cov = np.einsum("hni,hnj->hij", centred, centred)  # [H, 3, 3]
+        eigvals, eigvecs = np.linalg.eigh(cov)
+        normals = eigvecs[:, :, 0]
+        # second eigenvalue ~0 means the subset is collinear
+        normals = normals * (eigvals[:, 1:2] > 1e-12 * np.maximum(eigvals[:, 2:3], 1e-300))
+    norms = np.linalg.norm(normals, axis=1, keepdims=True)
+    valid = norms[:, 0] > 1e-10 * scale**2
+    normals = np.where(valid[:, None], normals / np.where(norms > 0, norms, 1.0), 0.0)
+    offsets = np.einsum("hi,hi->h", normals, centroids)
+    return normals, offsets
+
+
+def _required_iterations(inlier_ratio: float, probability: float, sample_size: int) -> float:
+    """k = log(1 - P) / log(1 - t^n) (paper Eq. 3)."""
+    good = inlier_ratio**sample_size
+    if good >= 1.0 - 1e-12:
+        return 1.0
+    if good <= 0.0:
+        return np.inf
+    return float(np.log(1.0 - probability) / np.log(1.0 - good))
+
+
+def fit_plane_ransac(
+    points: ArrayLike,
+    threshold: float = 0.001,
+    probability: float = 0.99,
+    sample_size: int = 3,
+    inlier_limit: int | None = None,
+    max_iterations: int = 1000,
+    refine: bool = True,
+    seed: int | np.random.Generator | None = None,
+    ray_fit: bool | None = None,
+) -> PlaneFit:
+    """RANSAC plane fit (paper Algorithm 1) with TLS per subset and an adaptive iteration count.
+
+    threshold: inlier distance to the plane, m (1 mm, the D435's quantisation step at 0.3-1 m).
+    probability: P, the wanted probability that one subset is all inliers (Eq. 2-3).
+    sample_size: n points per subset (3 = exact plane; more = TLS per subset).
+    inlier_limit: stop as soon as a hypothesis has this many inliers (n_limit); None = never.
+    max_iterations: hard cap on hypotheses evaluated, whatever k says.
+    refine: after RANSAC, refit on the inliers and re-select them until the inlier set stops changing.
+    seed: seed or Generator; the same seed gives the same fit.
+    ray_fit: final fit on inverse depth (see fit_plane_inverse_depth); None = when all z > 0.
+    """
+    if threshold <= 0 or not np.isfinite(threshold):
+        raise ValueError(f"threshold must be a positive distance in m, got {threshold!r}")
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f"probability must be in (0, 1), got {probability!r}")
+    if sample_size < 3:
+        raise ValueError(f"sample_size must be at least 3, got {sample_size}")
+    if max_iterations < 1:
+        raise ValueError(f"max_iterations must be at least 1, got {max_iterations}")
+    p = _validate_points(points, sample_size)
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+
+    # Hypotheses are scored on a fixed random subset of at most _SCORING_POINTS points: the inlier
+    # ratio that drives k is estimated as well from 2k points as from 6k, and the refinement below
+    # uses every point.
+    scoring = p if len(p) <= _SCORING_POINTS else p[rng.choice(len(p), _SCORING_POINTS, replace=False)]
+    n_points = len(scoring)
+    p32 = scoring.astype(np.float32)
+    scale = max(float(np.abs(scoring).max()), 1e-9)
+    centred = scoring - scoring.mean(axis=0)
+    _check_spread(np.sqrt(np.maximum(np.linalg.eigvalsh(centred.T @ centred)[::-1], 0.0)), scale, len(p))
+    best_count = -1
+    best_normal = np.zeros(3)
+    best_offset = 0.0
+    required = np.inf
+    iterations = 0
+    while iterations < max_iterations and iterations < required:
+        # the first batch is small: with a clean surface k is reached after a handful of hypotheses
+        wanted = _FIRST_BATCH if iterations == 0 else required - iterations
+        batch = int(min(_HYPOTHESES_PER_BATCH, max_iterations - iterations, max(wanted, 1)))
+        normals, offsets = _sample_planes(scoring, rng, batch, sample_size, scale)
+        # float32 scoring halves memory traffic; distances of 1e-4 m at 1 m keep 3 significant digits
+        distances = np.abs(p32 @ normals.T.astype(np.float32) - offsets.astype(np.float32))  # [N, H]
+        counts = np.count_nonzero(distances < threshold, axis=0)
+        counts[~normals.any(axis=1)] = -1
+        # Algorithm 1 evaluates one hypothesis per iteration: replay the batch in order so that
+        # the iteration count and the stopping rule are those of the sequential algorithm.
+        for h in range(batch):
+            iterations += 1
+            if counts[h] > best_count:
+                best_count = int(counts[h])
+                best_normal, best_offset = normals[h], float(offsets[h])
+                required = _required_iterations(best_count / n_points, probability, sample_size)
+            if (inlier_limit is not None and best_count >= inlier_limit) or iterations >= required:
+                break
+        if inlier_limit is not None and best_count >= inlier_limit:
+            break
+    if best_count < sample_size:
+        raise PlaneFitError(
+            f"no plane with at least {sample_size} inliers within {threshold * 1000:.2f} mm "
+            f"among {n_points} points after {iterations} iterations"
+        )
+
+    inliers = np.abs(p @ best_normal - best_offset) < threshold
+    use_ray = bool(np.all(p[:, 2] > 0)) if ray_fit is None else ray_fit
+    if not refine:
+        point = best_normal * best_offset
+        normal = _orient_toward_origin(best_normal, point)
+        residuals = p[inliers] @ best_normal - best_offset
+        return PlaneFit(normal, point, inliers, iterations, float(np.sqrt(np.mean(residuals**2))))
+
+    # Inlier gate and plane settle on the scoring subset first; a few rounds on every point follow.
+    subset_inliers = np.abs(scoring @ best_normal - best_offset) < threshold
+    solve_subset = _MaskedPlaneSolver(scoring, use_ray)
+    normal, offset = solve_subset(subset_inliers)
+    # The refinement gate starts above the threshold: a threshold equal to the depth quantisation step
+    # (1 mm) would otherwise cut through a quantisation level and let the fit tilt itself.
+    gate = _REFINE_GATE_FACTOR * threshold
+    for _ in range(_MAX_REFINE_ROUNDS):
+        distances = np.abs(scoring @ normal - offset)
+        # When the sensor noise is wider than the threshold, the inliers' residuals are a truncated
+        # Gaussian; widen the gate to 2.5 sigma of the estimated noise so the fit is not starved.
+        sigma = _sigma_from_truncated(distances[distances < gate], gate)
+        gate = max(_REFINE_GATE_FACTOR * threshold, _GATE_SIGMAS * sigma)
+        new_inliers = distances < gate
+        if np.count_nonzero(new_inliers) < 3 or np.array_equal(new_inliers, subset_inliers):
+            break
+        subset_inliers = new_inliers
+        normal, offset = solve_subset(subset_inliers)
+    if scoring is not p:
+        solve = _MaskedPlaneSolver(p, use_ray)
+        for _ in range(_MAX_REFINE_ROUNDS):
+            new_inliers = np.abs(p @ normal - offset) < gate
+            if np.count_nonzero(new_inliers) < 3 or np.array_equal(new_inliers, inliers):
+                break
+            inliers = new_inliers
+            normal, offset = solve(inliers)
+    final_inliers = np.abs(p @ normal - offset) < gate
+    centroid = p[final_inliers].mean(axis=0) if final_inliers.any() else p.mean(axis=0)
+    point = centroid - (centroid @ normal - offset) * normal
+    residuals = p[final_inliers] @ normal - offset if final_inliers.any() else np.zeros(1)
+    return PlaneFit(
+        normal=_orient_toward_origin(normal, point),
+        point=point,
+        inliers=final_inliers,
+        iterations=iterations,
+        rms_m=float(np.sqrt(np.mean(residuals**2))),
+    )
+
+
+class _MaskedPlaneSolver:
+    """Refits (normal, offset) on a subset of fixed points cheaply, by inverse depth or by TLS.
+
+    For the inverse-depth fit the normal equations of every point are stacked once ([N, 12]), so a
+    refit on any inlier mask is a single product with the mask.
+    """
+
+    def __init__(self, p: FloatArray, use_ray: bool) -> None:
+        self.p = p
+        self.use_ray = use_ray
+        if use_ray:
+            z = p[:, 2]
+            design = np.column_stack([p[:, 0] / z, p[:, 1] / z, np.ones(len(p))])  # [N, 3]
+            outer = (design[:, :, None] * design[:, None, :]).reshape(len(p), 9)
+            self.normal_equations = np.hstack([outer, design / z[:, None]])  # [N, 12]
+
+    def __call__(self, mask: BoolArray) -> tuple[FloatArray, float]:
+        if self.use_ray:
+            sums = mask.astype(np.float64) @ self.normal_equations  # [12]
+            gram, rhs = sums[:9].reshape(3, 3), sums[9:]
+            if np.linalg.det(gram) > 1e-12 * np.trace(gram) ** 3:
+                coeffs = np.linalg.solve(gram, rhs)
+                scale = float(np.linalg.norm(coeffs))
+                if np.isfinite(scale) and scale > 1e-12:
+                    return coeffs / scale, 1.0 / scale
+        sub = self.p[mask]
+        centroid = sub.mean(axis=0)
+        centred = sub - centroid
+        normal = np.linalg.eigh(centred.T @ centred)[1][:, 0]
+        return normal, float(normal @ centroid)
+
+
+_GATE_SIGMAS = 2.5
+_REFINE_GATE_FACTOR = 1.5
+_MAX_GATE_FACTOR = 4.0  # the gate never widens beyond this many thresholds
+
+
+def _sigma_from_truncated(abs_residuals: FloatArray, gate: float) -> float:
+    """Noise sigma of a zero-mean Gaussian from residuals truncated at +-gate (moment inversion).
+
+    The RMS of a Gaussian truncated at +-g grows with sigma toward g / sqrt(3) (uniform); the ratio
+    RMS / g is inverted through a table. Returns at most _MAX_GATE_FACTOR * gate / _GATE_SIGMAS.
+    """
+    if abs_residuals.size < 10:
+        return 0.0
+    ratio = float(np.sqrt(np.mean(abs_residuals**2))) / gate
+    # _RATIO_TABLE is increasing in sigma / gate, so interpolation inverts it
+    return float(np.interp(ratio, _RATIO_TABLE, _SIGMA_TABLE)) * gate
+
+
+def _truncated_rms_ratio(sigma_over_gate: float) -> float:
+    """RMS / gate of N(0, sigma^2) truncated to [-gate, gate], as a function of sigma / gate."""
+    a = 1.0 / sigma_over_gate  # gate in sigmas
+    pdf = np.exp(-0.5 * a * a) / np.sqrt(2 * np.pi)
+    mass = math.erf(a / np.sqrt(2))
+    var = 1.0 - 2 * a * pdf / mass  # variance in units of sigma^2
+    return float(np.sqrt(max(var, 0.0)) * sigma_over_gate)
+
+
+_SIGMA_TABLE = np.linspace(0.02, _MAX_GATE_FACTOR / _GATE_SIGMAS, 400)
+_RATIO_TABLE = np.array([_truncated_rms_ratio(s) for s in _SIGMA_TABLE])
