@@ -39,7 +39,7 @@ test: setup
 	$(VENV)/bin/pytest -q
 
 demo: setup
-	$(VENV)/bin/activescrew geometry-demo
+	$(VENV)/bin/activescrew demo
 
 bench: setup
 	$(PY) benchmarks/plane_fit.py

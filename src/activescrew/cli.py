@@ -17,7 +17,16 @@ from activescrew import __version__
 # (subcommand, owning module, one-line help). Order is the order shown in --help.
 COMMANDS: list[tuple[str, str, str]] = [
     ("demo", "activescrew.active.commands", "run the active loop in simulation and write an HTML report"),
+    ("run", "activescrew.active.commands", "run the active alignment loop (simulated or real cell)"),
+    ("experiment", "activescrew.active.commands", "experiments in simulation (active-vs-static: paper Table 2)"),
     ("geometry-demo", "activescrew.geometry.commands", "fit a plane to a synthetic D435-like depth patch"),
+    ("devices", "activescrew.hardware.commands", "list RealSense cameras"),
+    ("calibrate", "activescrew.calibration.commands", "hand-eye calibration with a ChArUco board"),
+    ("sim", "activescrew.sim.commands", "simulated cell: datasets and previews"),
+    ("train", "activescrew.detection.commands", "train the YOLOX screw detector (LogPolar IoU)"),
+    ("eval", "activescrew.detection.commands", "COCO mAP/mAP50/mAP75 of a detector checkpoint"),
+    ("detect", "activescrew.detection.commands", "detect screws in images and draw the boxes"),
+    ("export", "activescrew.detection.commands", "export a detector checkpoint to ONNX"),
 ]
 
 

@@ -1,0 +1,279 @@
+"""`activescrew run`, `demo` and `experiment`: the active loop in simulation or on the real cell."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def _add_loop_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--weights", help="detector checkpoint (.safetensors or .onnx); default: the shipped model")
+    parser.add_argument(
+        "--truth-detector",
+        action="store_true",
+        help="simulation only: use a detector double that returns the simulator's true boxes",
+    )
+    parser.add_argument("--standoff-m", type=float, default=0.30, help="camera-to-screw distance when aligned (0.30)")
+    parser.add_argument("--angle-tol-deg", type=float, default=1.0, help="alignment tolerance, deg (1.0)")
+    parser.add_argument("--max-iterations", type=int, default=5, help="alignment iterations before giving up (5)")
+    parser.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold (0.25)")
+
+
+def configure_run(parser: argparse.ArgumentParser) -> None:
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("--sim", action="store_true", help="run in the MuJoCo cell")
+    where.add_argument("--robot", choices=["ur"], help="run on a real UR arm (needs --host and --camera)")
+    parser.add_argument("--host", help="UR controller address (no default: set it yourself)")
+    parser.add_argument("--camera", choices=["realsense"], help="camera on the real cell")
+    parser.add_argument("--bag", help="RealSense .bag recording to play instead of a live camera")
+    parser.add_argument("--hand-eye", help="hand-eye calibration JSON from `activescrew calibrate hand-eye`")
+    parser.add_argument("--limits", help="safety limits file (TOML or JSON); default: the conservative defaults")
+    parser.add_argument("--seed", type=int, default=0, help="simulated pack and start view (0)")
+    parser.add_argument("--start", choices=["oblique", "top"], default="oblique", help="simulated start view")
+    parser.add_argument("--json", dest="json_out", help="write the result JSON here")
+    parser.add_argument("--report", help="write an HTML report into this folder")
+    _add_loop_options(parser)
+
+
+def configure_demo(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seed", type=int, default=3, help="simulated pack and start view (3)")
+    parser.add_argument("--out", default="runs/demo", help="report folder (runs/demo)")
+    _add_loop_options(parser)
+
+
+def configure_experiment(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("name", choices=["active-vs-static"], help="which experiment")
+    parser.add_argument("--scenes", type=int, default=20, help="held-out packs (20)")
+    parser.add_argument("--seed", type=int, default=10_000, help="first pack seed (10000, outside training seeds)")
+    parser.add_argument("--json", dest="json_out", help="write the JSON here")
+    _add_loop_options(parser)
+
+
+def _loop_config(args: argparse.Namespace) -> Any:
+    from activescrew.active.config import ActiveLoopConfig
+
+    return ActiveLoopConfig(
+        standoff_m=args.standoff_m, angle_tolerance_deg=args.angle_tol_deg, max_iterations=args.max_iterations
+    )
+
+
+def load_detector(weights: str | None, conf: float) -> tuple[Any, str]:
+    """The detector and a label saying which one it is."""
+    from activescrew.models import DEFAULT_WEIGHTS
+
+    path = Path(weights) if weights else DEFAULT_WEIGHTS
+    if not path.exists() and not path.with_suffix(".safetensors").exists():
+        raise SystemExit(
+            f"detector weights {path} not found. Train one with `activescrew train` and pass --weights, "
+            "or, in simulation, use --truth-detector."
+        )
+    from activescrew.detection.detector import Detector
+
+    return Detector.from_checkpoint(path, conf_threshold=conf), f"YOLOX checkpoint {path}"
+
+
+def _sim_detector(args: argparse.Namespace, cell: Any) -> tuple[Any, str]:
+    if args.truth_detector:
+        from activescrew.active.truth import SimTruthDetector
+
+        return SimTruthDetector(cell), "detector double reading the simulator's truth (not a network)"
+    return load_detector(args.weights, args.conf)
+
+
+def summarise(result: Any, truth: dict[str, Any] | None, detector_label: str) -> dict[str, Any]:
+    """The JSON block and the tables for the terminal and the report."""
+    payload = result.to_json()
+    if truth is not None:
+        payload["truth"] = truth
+    payload["detector"] = detector_label
+    its = [it for it in result.iterations if it.angle_error_deg is not None]
+    perception = [it.timings_ms.get("perception", 0.0) for it in result.iterations]
+    table = {
+        "outcome": result.outcome,
+        "detector": detector_label,
+        "iterations": len(result.iterations),
+        "angle error per iteration (loop estimate, deg)": ", ".join(f"{it.angle_error_deg:.2f}" for it in its),
+        "perception per iteration (median ms, without the network)": f"{np.median(perception):.1f}"
+        if perception
+        else "n/a",
+        "network forward per iteration (median ms)": f"{np.median([it.timings_ms.get('detect', 0) for it in its]):.1f}"
+        if its
+        else "n/a",
+        "simulated arm motion (s)": f"{sum(it.move_s for it in result.iterations):.2f}",
+        "screws localised": len(result.screws),
+    }
+    if truth is not None:
+        table["final angle error (truth, deg)"] = truth.get("final_angle_error_deg")
+        table["target position error (truth, mm)"] = truth.get("target_position_error_mm")
+        table["screws matched within 10 mm / median error (mm)"] = (
+            f"{truth.get('matched')} / {truth.get('median_position_error_mm')}"
+        )
+    truth_rows = (truth or {}).get("screws", [])
+    screw_rows = []
+    for i, s in enumerate(result.screws):
+        t = truth_rows[i] if i < len(truth_rows) else {}
+        x, y, z = s.position_base_m * 1000
+        screw_rows.append(
+            [
+                i,
+                s.class_name,
+                f"{s.score:.2f}",
+                f"{x:.1f}, {y:.1f}, {z:.1f}",
+                ", ".join(f"{v:.3f}" for v in s.axis_base),
+                t.get("position_error_mm", ""),
+                t.get("axis_error_deg", ""),
+            ]
+        )
+    header = ["#", "class", "score", "position base (mm)", "axis base", "pos. error (mm)", "axis error (deg)"]
+    return {"json": payload, "table": table, "screw_rows": screw_rows, "screw_header": header, "truth": truth}
+
+
+def print_table(table: dict[str, Any]) -> None:
+    width = max(len(k) for k in table)
+    print(f"| {'':<{width}} | value |")
+    print(f"|{'-' * (width + 2)}|-------|")
+    for key, value in table.items():
+        print(f"| {key:<{width}} | {value} |")
+
+
+def _write_outputs(summary: dict[str, Any], result: Any, json_out: str | None, report: str | None, title: str) -> None:
+    if json_out:
+        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_out).write_text(json.dumps(summary["json"], indent=1))
+        print(f"JSON: {json_out}")
+    if report:
+        from activescrew.active.report import write_report
+
+        path = write_report(result, report, summary, title)
+        print(f"report: {path}")
+
+
+def _run_sim(args: argparse.Namespace, report: str | None, json_out: str | None, title: str) -> int:
+    from activescrew.active.simulation import run_episode
+    from activescrew.sim import SimCell
+
+    with SimCell(args.seed) as cell:
+        detector, label = _sim_detector(args, cell)
+        episode = run_episode(cell, detector, args.seed, _loop_config(args), start=getattr(args, "start", "oblique"))
+    summary = summarise(episode.result, episode.truth, label)
+    print(f"simulated pack seed {args.seed}: {episode.result.message}")
+    print_table(summary["table"])
+    _write_outputs(summary, episode.result, json_out, report, title)
+    return 0 if episode.result.outcome in ("converged", "not_converged") else 1
+
+
+def run_run(args: argparse.Namespace) -> int:
+    if args.sim:
+        return _run_sim(args, args.report, args.json_out, f"Active screw detection, simulated pack {args.seed}")
+    return _run_real(args)
+
+
+def _run_real(args: argparse.Namespace) -> int:
+    if not args.host or not args.camera:
+        raise SystemExit("--robot ur needs --host ADDRESS and --camera realsense (there is no default robot address)")
+    if args.truth_detector:
+        raise SystemExit("--truth-detector exists only in simulation")
+    from activescrew.active.loop import ActiveScrewDetector
+    from activescrew.hardware.realsense import RealSenseCamera, RealSenseConfig
+    from activescrew.hardware.safety import SafetyLimits
+    from activescrew.hardware.ur import URArm, URConfig
+
+    limits = SafetyLimits.from_file(args.limits) if args.limits else SafetyLimits()
+    print(limits.describe())
+    if not args.hand_eye:
+        raise SystemExit("--hand-eye FILE is required on the real cell (run `activescrew calibrate hand-eye` first)")
+    detector, label = load_detector(args.weights, args.conf)
+    arm = URArm(URConfig(host=args.host, hand_eye_file=Path(args.hand_eye), limits=limits))
+    camera = RealSenseCamera(RealSenseConfig(bag_path=Path(args.bag) if args.bag else None))
+    with arm, camera:
+        result = ActiveScrewDetector(detector, camera, arm, _loop_config(args), limits).run()
+    summary = summarise(result, None, label)
+    print(f"real cell: {result.message}")
+    print_table(summary["table"])
+    _write_outputs(summary, result, args.json_out, args.report, "Active screw detection, real cell")
+    return 0 if result.outcome in ("converged", "not_converged") else 1
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from activescrew.models import DEFAULT_WEIGHTS
+
+    if not args.truth_detector and not args.weights and not DEFAULT_WEIGHTS.exists():
+        print(f"note: no shipped model at {DEFAULT_WEIGHTS}; the demo uses the simulator-truth detector double")
+        args.truth_detector = True
+    args.start = "oblique"
+    out = Path(args.out)
+    return _run_sim(args, str(out), str(out / "result.json"), f"activescrew demo: simulated pack {args.seed}")
+
+
+def run_experiment(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from activescrew.active.simulation import coco_categories, coco_frame, coco_predictions, run_episode
+    from activescrew.detection.evaluate import coco_map
+    from activescrew.sim import SimCell
+
+    scenes: list[dict[str, Any]] = []
+    gt: dict[str, dict[str, Any]] = {
+        k: {"images": [], "annotations": [], "categories": coco_categories()} for k in ("static", "active")
+    }
+    preds: dict[str, list[dict[str, Any]]] = {"static": [], "active": []}
+    label = ""
+    for i in tqdm(range(args.scenes), desc="active-vs-static", unit="scene", file=sys.stderr):
+        seed = args.seed + i
+        with SimCell(seed) as cell:
+            detector, label = _sim_detector(args, cell)
+            ep = run_episode(cell, detector, seed, _loop_config(args), start="oblique")
+            k = cell.intrinsics
+        scenes.append(
+            {
+                "seed": seed,
+                "outcome": ep.result.outcome,
+                "iterations": len(ep.result.iterations),
+                **{key: ep.truth.get(key) for key in ("final_angle_error_deg", "target_position_error_mm", "matched")},
+            }
+        )
+        for name, truth, dets in (
+            ("static", ep.start_truth, ep.start_detections),
+            ("active", ep.final_truth, ep.final_detections),
+        ):
+            if not truth:
+                continue
+            image, annotations = coco_frame(i + 1, truth, k.width, k.height)
+            gt[name]["images"].append(image)
+            gt[name]["annotations"].extend(annotations)
+            preds[name].extend(coco_predictions(i + 1, dets))
+    out: dict[str, Any] = {"detector": label, "scenes": scenes}
+    for name in ("static", "active"):
+        for j, a in enumerate(gt[name]["annotations"]):
+            a["id"] = j + 1
+        metrics = coco_map(gt[name], preds[name])
+        out[name] = {"mAP50": metrics["mAP50"], "mAP75": metrics["mAP75"], "mAP": metrics["mAP"]}
+    angles = [s["final_angle_error_deg"] for s in scenes if s["final_angle_error_deg"] is not None]
+    positions = [s["target_position_error_mm"] for s in scenes if s["target_position_error_mm"] is not None]
+    out["median_final_angle_error_deg"] = float(np.median(angles)) if angles else None
+    out["median_target_position_error_mm"] = float(np.median(positions)) if positions else None
+    out["median_iterations"] = float(np.median([s["iterations"] for s in scenes]))
+    print(
+        f"active vs static on {args.scenes} held-out packs (seeds {args.seed}..{args.seed + args.scenes - 1}), {label}"
+    )
+    print("| method | mAP50 (%) | mAP75 (%) |")
+    print("|---|---|---|")
+    print(f"| Normal (start pose) | {100 * out['static']['mAP50']:.2f} | {100 * out['static']['mAP75']:.2f} |")
+    print(f"| With self-calibration | {100 * out['active']['mAP50']:.2f} | {100 * out['active']['mAP75']:.2f} |")
+    print(
+        f"median iterations {out['median_iterations']}, "
+        f"median final angle error {out['median_final_angle_error_deg']} deg, "
+        f"median target position error {out['median_target_position_error_mm']} mm"
+    )
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps(out, indent=1))
+        print(f"JSON: {args.json_out}")
+    return 0

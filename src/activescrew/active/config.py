@@ -1,0 +1,41 @@
+"""Configuration of the active alignment loop (paper §2.1, Fig. 4)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ActiveLoopConfig:
+    """Every default is the documented behaviour of `activescrew run`."""
+
+    standoff_m: float = 0.30  # camera distance from the target screw's top along its normal after a move, m
+    angle_tolerance_deg: float = 1.0  # converged when optical axis and -normal differ by less than this, deg
+    centre_tolerance_px: float = 12.0  # ...and the target box centre is this close to the principal point, px
+    max_iterations: int = 5  # capture/fit/move cycles before reporting not_converged
+    margin_px: int = 10  # relaxed crop around the target box for Otsu (paper §3.1: 10 px)
+    widen_margins_px: tuple[int, ...] = (20, 40)  # crop margins tried in turn when background points are too few
+    min_background_points: int = 60  # fewer background depth points than this cannot fit a plane
+    ransac_threshold_m: float = 0.001  # RANSAC inlier distance, m (1 mm)
+    ransac_probability: float = 0.99  # RANSAC success probability P (paper: 0.99)
+    ransac_max_iterations: int = 1000  # cap on RANSAC hypotheses
+    min_depth_m: float = 0.1  # depth nearer than this is invalid (D435 minimum range), m
+    max_depth_m: float = 2.0  # depth farther than this is ignored, m
+    no_screw_backoff_m: float = 0.10  # when nothing is detected, back the camera off along its axis by this, m
+    no_screw_backoffs: int = 1  # how many back-offs to try before reporting no_screws
+    frame_retries: int = 3  # reads retried when a frame is missing or stale before aborting
+    max_steps_per_move: int = 200  # safety-capped steps one move may take before it counts as unreachable
+    screw_top_percentile: float = 90.0  # height percentile of the screw part taken as the head's top
+    seed: int = 0  # RANSAC seed; iteration i uses seed + i
+
+    def __post_init__(self) -> None:
+        if self.standoff_m <= 0:
+            raise ValueError(f"standoff_m must be positive, got {self.standoff_m}")
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be at least 1, got {self.max_iterations}")
+        if self.angle_tolerance_deg <= 0 or self.centre_tolerance_px <= 0:
+            raise ValueError("angle_tolerance_deg and centre_tolerance_px must be positive")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

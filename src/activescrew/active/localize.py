@@ -1,0 +1,97 @@
+"""3-D position and axis of a screw from its box, the depth image and the background plane."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from activescrew.geometry.camera import Intrinsics, box_point_to_pixel, deproject, depth_to_points
+from activescrew.geometry.plane import PlaneFit, fit_plane_ransac
+from activescrew.perception.segment import ScrewSegmentation, segment_screw
+
+FloatArray = NDArray[np.float64]
+
+
+class TooFewPoints(ValueError):
+    """The crop has too few valid background depth points for a plane fit."""
+
+
+@dataclass(frozen=True)
+class ScrewFit:
+    """Segmentation, background plane and the top-centre estimate of one screw (camera frame)."""
+
+    segmentation: ScrewSegmentation
+    background_points: FloatArray  # [N, 3] camera frame, m
+    plane: PlaneFit
+    top_centre_m: FloatArray  # [3] camera frame, m
+    head_height_m: float  # top of the screw part above the background plane, m
+
+
+def box_centre_ray(box_xyxy: ArrayLike, intrinsics: Intrinsics) -> FloatArray:
+    """Unit-z ray [3] (z = 1) through the box centre, with the half-pixel shift of CONVENTIONS.md."""
+    x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=float).reshape(4)
+    u, v = box_point_to_pixel((x1 + x2) / 2, (y1 + y2) / 2)
+    return deproject(u, v, 1.0, intrinsics)
+
+
+def box_depth_m(depth_m: NDArray[np.floating], box_xyxy: ArrayLike, min_depth_m: float = 0.1) -> float:
+    """Median valid depth in the central half of a box, m (inf when it has none)."""
+    x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=float).reshape(4)
+    w, h = x2 - x1, y2 - y1
+    h_img, w_img = depth_m.shape
+    c0, c1 = int(max(x1 + w / 4, 0)), int(min(np.ceil(x2 - w / 4), w_img))
+    r0, r1 = int(max(y1 + h / 4, 0)), int(min(np.ceil(y2 - h / 4), h_img))
+    patch = np.asarray(depth_m[r0:r1, c0:c1], dtype=float)
+    valid = patch[np.isfinite(patch) & (patch >= min_depth_m)]
+    return float(np.median(valid)) if valid.size else float("inf")
+
+
+def fit_screw(
+    rgb: NDArray[np.uint8],
+    depth_m: NDArray[np.floating],
+    box_xyxy: ArrayLike,
+    intrinsics: Intrinsics,
+    margin_px: int = 10,
+    min_background_points: int = 60,
+    threshold_m: float = 0.001,
+    probability: float = 0.99,
+    max_iterations: int = 1000,
+    min_depth_m: float = 0.1,
+    max_depth_m: float = 2.0,
+    top_percentile: float = 90.0,
+    seed: int | None = 0,
+) -> ScrewFit:
+    """Split, fit the background plane, and place the screw's top centre on the box-centre ray.
+
+    The top is the ``top_percentile`` height (above the plane) of the screw part's points in the
+    central half of the box; the top centre is where the ray through the box centre meets the plane
+    raised by that height. Raises SegmentationError, TooFewPoints or PlaneFitError.
+    """
+    seg = segment_screw(rgb, box_xyxy, margin_px)
+    points = depth_to_points(depth_m, intrinsics, seg.background_mask, min_depth_m, max_depth_m)
+    if len(points) < min_background_points:
+        raise TooFewPoints(
+            f"{len(points)} valid background depth points around box "
+            f"{np.round(np.asarray(box_xyxy, float), 1).tolist()} with a {margin_px} px margin "
+            f"(need {min_background_points})"
+        )
+    plane = fit_plane_ransac(
+        points, threshold=threshold_m, probability=probability, max_iterations=max_iterations, seed=seed
+    )
+    x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=float).reshape(4)
+    central = np.zeros(seg.screw_mask.shape, dtype=bool)
+    w, h = x2 - x1, y2 - y1
+    central[int(max(y1 + h / 4, 0)) : int(np.ceil(y2 - h / 4)), int(max(x1 + w / 4, 0)) : int(np.ceil(x2 - w / 4))] = (
+        True
+    )
+    screw_points = depth_to_points(depth_m, intrinsics, seg.screw_mask & central, min_depth_m, max_depth_m)
+    heights = plane.distances(screw_points) if len(screw_points) else np.zeros(0)
+    heights = heights[heights > 0]
+    head_height = float(np.percentile(heights, top_percentile)) if heights.size else 0.0
+    ray = box_centre_ray(box_xyxy, intrinsics)
+    along = float(plane.normal @ ray)
+    # a ray grazing the surface has no stable intersection; fall back to the plane's point
+    top = plane.point.copy() if abs(along) < 1e-6 else ray * (plane.offset_m + head_height) / along
+    return ScrewFit(seg, points, plane, top, head_height)

@@ -1,0 +1,354 @@
+"""The closed alignment loop of Active Screw Detection (paper Fig. 2 and Fig. 4)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from activescrew.active.config import ActiveLoopConfig
+from activescrew.active.localize import ScrewFit, TooFewPoints, box_centre_ray, box_depth_m, fit_screw
+from activescrew.active.records import Detections2D, IterationRecord, LocalizedScrew, LoopResult
+from activescrew.geometry.plane import PlaneFitError
+from activescrew.geometry.transforms import (
+    angle_between,
+    invert,
+    look_along,
+    make_transform,
+    rotate_vectors,
+    transform_points,
+)
+from activescrew.hardware.interfaces import (
+    Arm,
+    ArmError,
+    Camera,
+    CollisionError,
+    FrameError,
+    RGBDFrame,
+    UnreachablePose,
+)
+from activescrew.hardware.safety import SafetyLimits, UnsafeMotion, check_standoff
+from activescrew.perception.segment import SegmentationError
+
+FloatArray = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+# Two boxes whose screw depths differ by less than this are tied for "nearest to the arm", m.
+_DEPTH_TIE_M = 0.005
+# A detection this close (m, base frame) to the previous target estimate is the same screw.
+_TRACK_RADIUS_M = 0.02
+
+
+class ScrewDetector(Protocol):
+    """Anything with ``detect(rgb) -> result`` whose result has boxes_xyxy, scores, labels, class_names."""
+
+    def detect(self, rgb: NDArray[np.uint8]) -> Any: ...
+
+
+class _Abort(Exception):
+    def __init__(self, outcome: str, message: str) -> None:
+        super().__init__(message)
+        self.outcome = outcome
+        self.message = message
+
+
+def as_detections(result: Any) -> Detections2D:
+    """Normalise a detector's result into Detections2D (float32 boxes [K, 4], scores, int64 labels)."""
+    boxes = np.asarray(result.boxes_xyxy, dtype=np.float32).reshape(-1, 4)
+    return Detections2D(
+        boxes_xyxy=boxes,
+        scores=np.asarray(result.scores, dtype=np.float32).reshape(-1),
+        labels=np.asarray(result.labels, dtype=np.int64).reshape(-1),
+        class_names=list(result.class_names),
+    )
+
+
+class ActiveScrewDetector:
+    """Aligns the eye-in-hand camera with the nearest screw's surface normal, then localises every screw.
+
+    ``run()`` never raises for the failures the loop knows (see records.OUTCOMES); after any abort it
+    commands no further motion. ``on_iteration`` is called with each finished IterationRecord.
+    """
+
+    def __init__(
+        self,
+        detector: ScrewDetector,
+        camera: Camera,
+        arm: Arm,
+        config: ActiveLoopConfig | None = None,
+        limits: SafetyLimits | None = None,
+        on_iteration: Callable[[IterationRecord], None] | None = None,
+    ) -> None:
+        self.detector = detector
+        self.camera = camera
+        self.arm = arm
+        self.config = config or ActiveLoopConfig()
+        self.limits = limits or SafetyLimits()
+        self.on_iteration = on_iteration
+
+    # --- public ------------------------------------------------------------------------------
+    def run(self) -> LoopResult:
+        cfg = self.config
+        iterations: list[IterationRecord] = []
+        previous_target: FloatArray | None = None
+        try:
+            record: IterationRecord | None = None
+            for index in range(cfg.max_iterations):
+                record = self._observe(index, previous_target)
+                iterations.append(record)
+                assert record.target_position_base_m is not None and record.normal_base is not None
+                previous_target = record.target_position_base_m
+                if self._aligned(record):
+                    if self.on_iteration:
+                        self.on_iteration(record)
+                    return self._post_detect("converged", "aligned within tolerance", iterations, record)
+                self._move_over_target(record)
+                if self.on_iteration:
+                    self.on_iteration(record)
+            # not converged: localise from the view the last move reached
+            final = self._observe(cfg.max_iterations, previous_target, for_post=True)
+            iterations.append(final)
+            return self._post_detect(
+                "not_converged",
+                f"angle/centre still outside tolerance after {cfg.max_iterations} iterations",
+                iterations,
+                final,
+            )
+        except _Abort as abort:
+            self._stop_quietly()
+            log.warning("active loop aborted: %s (%s)", abort.outcome, abort.message)
+            return LoopResult(outcome=abort.outcome, message=abort.message, iterations=iterations, screws=[])
+
+    # --- steps -------------------------------------------------------------------------------
+    def _capture(self) -> tuple[RGBDFrame, FloatArray, float]:
+        t0 = time.perf_counter()
+        last_error: Exception | None = None
+        for _ in range(self.config.frame_retries + 1):
+            try:
+                frame = self.camera.read()
+                break
+            except FrameError as exc:
+                last_error = exc
+        else:
+            raise _Abort("camera_failed", f"no usable frame after {self.config.frame_retries + 1} reads: {last_error}")
+        try:
+            T_base_camera = frame.T_base_camera if frame.T_base_camera is not None else self.arm.camera_pose()
+        except ArmError as exc:
+            raise _Abort("arm_failed", f"cannot read the arm pose: {exc}") from None
+        return frame, np.asarray(T_base_camera, dtype=float), 1000 * (time.perf_counter() - t0)
+
+    def _detect(self, frame: RGBDFrame) -> tuple[Detections2D, float]:
+        t0 = time.perf_counter()
+        detections = as_detections(self.detector.detect(frame.rgb))
+        return detections, 1000 * (time.perf_counter() - t0)
+
+    def _observe(self, index: int, previous_target: FloatArray | None, for_post: bool = False) -> IterationRecord:
+        cfg = self.config
+        frame, T_base_camera, capture_ms = self._capture()
+        detections, detect_ms = self._detect(frame)
+        backoffs = 0
+        move_s = 0.0
+        while len(detections) == 0:
+            if backoffs >= cfg.no_screw_backoffs:
+                raise _Abort(
+                    "no_screws", f"no screw detected (after {backoffs} back-off(s) of {cfg.no_screw_backoff_m} m)"
+                )
+            backoffs += 1
+            T_back = T_base_camera @ make_transform(translation=[0.0, 0.0, -cfg.no_screw_backoff_m])
+            move_s += self._move_camera(T_back)[0]
+            frame, T_base_camera, capture_ms = self._capture()
+            detections, detect_ms = self._detect(frame)
+        record = IterationRecord(index=index, frame=frame, T_base_camera=T_base_camera, detections=detections)
+        record.move_s = move_s
+        record.timings_ms.update(capture=capture_ms, detect=detect_ms)
+
+        t0 = time.perf_counter()
+        target = self._choose_target(frame, T_base_camera, detections, previous_target)
+        record.target_index = target
+        fit = self._fit_target(frame, detections.boxes_xyxy[target], index)
+        record.margin_px = fit[1]
+        screw_fit = fit[0]
+        record.segmentation = screw_fit.segmentation
+        record.background_points_camera = screw_fit.background_points
+        record.plane = screw_fit.plane
+        record.normal_camera = screw_fit.plane.normal
+        record.normal_base = rotate_vectors(T_base_camera, screw_fit.plane.normal)
+        record.target_position_base_m = transform_points(T_base_camera, screw_fit.top_centre_m)
+        record.angle_error_deg = float(np.degrees(angle_between([0.0, 0.0, 1.0], -screw_fit.plane.normal)))
+        x1, y1, x2, y2 = detections.boxes_xyxy[target]
+        k = frame.intrinsics
+        record.centre_error_px = float(np.hypot((x1 + x2) / 2 - 0.5 - k.cx, (y1 + y2) / 2 - 0.5 - k.cy))
+        record.timings_ms["perception"] = 1000 * (time.perf_counter() - t0)
+        return record
+
+    def _choose_target(
+        self,
+        frame: RGBDFrame,
+        T_base_camera: FloatArray,
+        detections: Detections2D,
+        previous_target: FloatArray | None,
+    ) -> int:
+        """b_min: the box whose screw is nearest the camera; ties broken by distance to the image centre.
+
+        After the first iteration the screw nearest the previous target estimate is kept, so a move
+        that brings another screw closer does not switch targets.
+        """
+        k = frame.intrinsics
+        depths = np.array([box_depth_m(frame.depth_m, b, self.config.min_depth_m) for b in detections.boxes_xyxy])
+        centres = np.array(
+            [[(b[0] + b[2]) / 2 - 0.5 - k.cx, (b[1] + b[3]) / 2 - 0.5 - k.cy] for b in detections.boxes_xyxy]
+        )
+        centre_dist = np.hypot(centres[:, 0], centres[:, 1])
+        if previous_target is not None:
+            finite = np.isfinite(depths)
+            if finite.any():
+                rays = np.array([box_centre_ray(b, k) for b in detections.boxes_xyxy])
+                estimates = transform_points(T_base_camera, rays * np.where(finite, depths, 0)[:, None])
+                dist = np.linalg.norm(estimates - previous_target, axis=1)
+                dist[~finite] = np.inf
+                best = int(np.argmin(dist))
+                if dist[best] < _TRACK_RADIUS_M:
+                    return best
+        if not np.isfinite(depths).any():
+            return int(np.argmin(centre_dist))
+        tie_bucket = np.floor(np.where(np.isfinite(depths), depths, 1e9) / _DEPTH_TIE_M)
+        order = np.lexsort((centre_dist, tie_bucket))
+        return int(order[0])
+
+    def _fit_target(self, frame: RGBDFrame, box: NDArray[np.float32], index: int) -> tuple[ScrewFit, int]:
+        cfg = self.config
+        margins = (cfg.margin_px, *cfg.widen_margins_px)
+        last: Exception | None = None
+        for margin in margins:
+            try:
+                fit = fit_screw(
+                    frame.rgb,
+                    frame.depth_m,
+                    box,
+                    frame.intrinsics,
+                    margin_px=margin,
+                    min_background_points=cfg.min_background_points,
+                    threshold_m=cfg.ransac_threshold_m,
+                    probability=cfg.ransac_probability,
+                    max_iterations=cfg.ransac_max_iterations,
+                    min_depth_m=cfg.min_depth_m,
+                    max_depth_m=cfg.max_depth_m,
+                    top_percentile=cfg.screw_top_percentile,
+                    seed=cfg.seed + index,
+                )
+                return fit, margin
+            except TooFewPoints as exc:
+                last = exc
+            except SegmentationError as exc:
+                raise _Abort("segmentation_failed", str(exc)) from None
+            except PlaneFitError as exc:
+                raise _Abort("plane_fit_failed", str(exc)) from None
+        raise _Abort("too_few_background_points", f"{last} (margins tried: {list(margins)} px)")
+
+    def _aligned(self, record: IterationRecord) -> bool:
+        assert record.angle_error_deg is not None and record.centre_error_px is not None
+        return (
+            record.angle_error_deg < self.config.angle_tolerance_deg
+            and record.centre_error_px < self.config.centre_tolerance_px
+        )
+
+    def _move_over_target(self, record: IterationRecord) -> None:
+        assert record.normal_base is not None and record.target_position_base_m is not None
+        assert record.plane is not None
+        up_hint = -record.T_base_camera[:3, 1]  # keep the current roll: image up stays where it is
+        T_target = look_along(record.normal_base, record.target_position_base_m, self.config.standoff_m, up_hint)
+        record.T_base_camera_target = T_target
+        plane_point_base = transform_points(record.T_base_camera, record.plane.point)
+        try:
+            check_standoff(T_target, plane_point_base, record.normal_base, self.limits)
+        except UnsafeMotion as exc:
+            raise _Abort("unsafe_motion", f"target camera pose refused: {exc}") from None
+        t0 = time.perf_counter()
+        move_s, steps = self._move_camera(T_target)
+        record.move_s += move_s
+        record.move_steps = steps
+        record.timings_ms["move"] = 1000 * (time.perf_counter() - t0)
+
+    def _move_camera(self, T_base_camera_target: FloatArray) -> tuple[float, int]:
+        """Move the camera through the arm's safety-capped steps until it arrives; returns (s, steps)."""
+        T_base_tcp = T_base_camera_target @ invert(self.arm.T_tcp_camera)
+        total = 0.0
+        try:
+            for step in range(1, self.config.max_steps_per_move + 1):
+                result = self.arm.move_to(T_base_tcp)
+                total += result.duration_s
+                if not result.clamped:
+                    return total, step
+        except UnsafeMotion as exc:
+            raise _Abort("unsafe_motion", f"move refused by the safety envelope: {exc}") from None
+        except CollisionError as exc:
+            raise _Abort("collision", str(exc)) from None
+        except UnreachablePose as exc:
+            raise _Abort("unreachable", str(exc)) from None
+        except ArmError as exc:
+            raise _Abort("arm_failed", str(exc)) from None
+        raise _Abort("unreachable", f"the arm did not arrive within {self.config.max_steps_per_move} capped steps")
+
+    def _post_detect(
+        self, outcome: str, message: str, iterations: list[IterationRecord], record: IterationRecord
+    ) -> LoopResult:
+        """Localise every screw detected in the final view (its detections are the post-detection)."""
+        cfg = self.config
+        frame, T_base_camera = record.frame, record.T_base_camera
+        t0 = time.perf_counter()
+        screws: list[LocalizedScrew] = []
+        assert record.plane is not None
+        for i, box in enumerate(record.detections.boxes_xyxy):
+            try:
+                fit = fit_screw(
+                    frame.rgb,
+                    frame.depth_m,
+                    box,
+                    frame.intrinsics,
+                    margin_px=cfg.margin_px,
+                    min_background_points=cfg.min_background_points,
+                    threshold_m=cfg.ransac_threshold_m,
+                    probability=cfg.ransac_probability,
+                    max_iterations=cfg.ransac_max_iterations,
+                    min_depth_m=cfg.min_depth_m,
+                    max_depth_m=cfg.max_depth_m,
+                    top_percentile=cfg.screw_top_percentile,
+                    seed=cfg.seed + 1000 + i,
+                )
+            except (SegmentationError, TooFewPoints, PlaneFitError) as exc:
+                log.info("post-detection: box %s not localised: %s", np.round(box, 1).tolist(), exc)
+                continue
+            axis_camera = fit.plane.normal
+            screws.append(
+                LocalizedScrew(
+                    class_name=record.detections.class_names[i],
+                    score=float(record.detections.scores[i]),
+                    box_xyxy=np.asarray(box, dtype=float),
+                    position_camera_m=fit.top_centre_m,
+                    axis_camera=axis_camera,
+                    position_base_m=transform_points(T_base_camera, fit.top_centre_m),
+                    axis_base=rotate_vectors(T_base_camera, axis_camera),
+                    plane_inliers=int(fit.plane.inliers.sum()),
+                    head_height_m=fit.head_height_m,
+                )
+            )
+        record.timings_ms["post"] = 1000 * (time.perf_counter() - t0)
+        return LoopResult(
+            outcome=outcome,
+            message=message,
+            iterations=iterations,
+            screws=screws,
+            post_frame=frame,
+            post_detections=record.detections,
+            post_T_base_camera=T_base_camera,
+        )
+
+    def _stop_quietly(self) -> None:
+        try:
+            self.arm.stop()
+        except Exception as exc:  # the arm may be the thing that failed
+            log.warning("arm.stop() after abort failed: %s", exc)

@@ -1,0 +1,7 @@
+"""Models shipped with the package."""
+
+from pathlib import Path
+
+MODELS_DIR = Path(__file__).resolve().parent
+# The default detector: YOLOX-nano trained on simulated packs (see MODEL_CARD.md beside it).
+DEFAULT_WEIGHTS = MODELS_DIR / "yolox_nano_sim.safetensors"

@@ -1,0 +1,197 @@
+"""Synthetic datasets from the simulated cell: PNG colour and 16-bit depth, COCO JSON, Pascal VOC XML.
+
+Layout of ``out``:
+  images/NNNNNN.png        colour (RGB on disk as PNG)
+  depth/NNNNNN.png         uint16 depth in ``depth_unit_m`` (1 mm by default), 0 = no data
+  annotations.json         COCO, categories 1 = hex_screw, 2 = hex_nut
+  Annotations/NNNNNN.xml   Pascal VOC as LabelImg writes it (1-based inclusive pixel indices)
+  cameras.json             intrinsics (width, height, fx, fy, cx, cy, depth_scale) and every T_base_camera
+Screws seen with a visible fraction under the threshold are kept and marked ``iscrowd = 1`` (COCO)
+and ``<difficult>1</difficult>`` (VOC), so evaluation ignores rather than penalises them.
+"""
+
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from activescrew.hardware.interfaces import CollisionError, UnreachablePose
+from activescrew.sim.cell import ScrewTruth, SimCell
+from activescrew.sim.config import RenderConfig, SimConfig
+from activescrew.sim.pack import CLASS_NAMES
+
+VIEWS = ("top", "oblique", "mixed")
+COCO_CATEGORIES = [{"id": i + 1, "name": name, "supercategory": "fastener"} for i, name in enumerate(CLASS_NAMES)]
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """What ``write_dataset`` generates."""
+
+    images: int = 100  # number of images
+    seed: int = 0  # seeds packs, views, lighting and sensor noise
+    views: str = "mixed"  # "top" (aligned, the paper's bias), "oblique" (25-65 deg) or "mixed" (half each)
+    width: int = 640  # image width, px
+    height: int = 480  # image height, px
+    images_per_pack: int = 25  # a new pack is generated after this many images
+    min_visible_pixels: int = 6  # screws with fewer visible pixels are not annotated at all
+    visible_fraction_threshold: float = 0.3  # below this a screw is crowd (COCO) / difficult (VOC)
+    shadows: bool = True  # render shadows (slower, more realistic)
+
+    def __post_init__(self) -> None:
+        if self.views not in VIEWS:
+            raise ValueError(f"DatasetConfig.views must be one of {VIEWS}, got {self.views!r}")
+        if self.images < 1:
+            raise ValueError(f"DatasetConfig.images must be >= 1, got {self.images}")
+        if self.images_per_pack < 1:
+            raise ValueError(f"DatasetConfig.images_per_pack must be >= 1, got {self.images_per_pack}")
+
+
+def _voc_xml(file_name: str, width: int, height: int, objects: list[tuple[ScrewTruth, bool]]) -> ET.ElementTree:
+    root = ET.Element("annotation")
+    ET.SubElement(root, "folder").text = "images"
+    ET.SubElement(root, "filename").text = file_name
+    ET.SubElement(root, "path").text = f"images/{file_name}"
+    source = ET.SubElement(root, "source")
+    ET.SubElement(source, "database").text = "Unknown"
+    size = ET.SubElement(root, "size")
+    ET.SubElement(size, "width").text = str(width)
+    ET.SubElement(size, "height").text = str(height)
+    ET.SubElement(size, "depth").text = "3"
+    ET.SubElement(root, "segmented").text = "0"
+    for truth, difficult in objects:
+        assert truth.box_xyxy is not None
+        x1, y1, x2, y2 = (int(round(v)) for v in truth.box_xyxy)
+        obj = ET.SubElement(root, "object")
+        ET.SubElement(obj, "name").text = truth.class_name
+        ET.SubElement(obj, "pose").text = "Unspecified"
+        truncated = x1 <= 0 or y1 <= 0 or x2 >= width or y2 >= height
+        ET.SubElement(obj, "truncated").text = "1" if truncated else "0"
+        ET.SubElement(obj, "difficult").text = "1" if difficult else "0"
+        box = ET.SubElement(obj, "bndbox")
+        # LabelImg: 1-based inclusive pixel indices (CONVENTIONS.md)
+        ET.SubElement(box, "xmin").text = str(x1 + 1)
+        ET.SubElement(box, "ymin").text = str(y1 + 1)
+        ET.SubElement(box, "xmax").text = str(x2)
+        ET.SubElement(box, "ymax").text = str(y2)
+    tree = ET.ElementTree(root)
+    ET.indent(tree, space="\t")
+    return tree
+
+
+def _rle(mask: np.ndarray) -> dict[str, object]:
+    from pycocotools import mask as mask_utils
+
+    enc = mask_utils.encode(np.asfortranarray(mask.astype(np.uint8)))
+    return {"size": [int(enc["size"][0]), int(enc["size"][1])], "counts": enc["counts"].decode("ascii")}
+
+
+def write_dataset(out: str | Path, cfg: DatasetConfig,
+                  progress: Callable[[int], None] | None = None) -> dict[str, object]:
+    """Render ``cfg.images`` frames into ``out`` (see the module docstring); returns a summary dict."""
+    out = Path(out)
+    for sub in ("images", "depth", "Annotations"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng([cfg.seed, 11])
+    sim_cfg = SimConfig(width=cfg.width, height=cfg.height, render=RenderConfig(shadows=cfg.shadows),
+                        visible_fraction_threshold=cfg.visible_fraction_threshold)
+    images, annotations, frames = [], [], []
+    cell: SimCell | None = None
+    ann_id = 0
+    n_crowd = 0
+    try:
+        for index in range(cfg.images):
+            if index % cfg.images_per_pack == 0:
+                if cell is not None:
+                    cell.close()
+                cell = SimCell(int(rng.integers(0, 2**31 - 1)), sim_cfg)
+            assert cell is not None
+            view = cfg.views if cfg.views != "mixed" else ("top" if rng.random() < 0.5 else "oblique")
+            T = _sample_view(cell, view, rng)
+            cell.randomize_lighting(rng)
+            frame = cell.capture()
+            truth = cell.ground_truth()
+            name = f"{index:06d}.png"
+            cv2.imwrite(str(out / "images" / name), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+            unit = cell.config.depth_noise.depth_unit_m
+            depth_u16 = np.clip(np.round(frame.depth_m / unit), 0, 65535).astype(np.uint16)
+            cv2.imwrite(str(out / "depth" / name), depth_u16)
+            images.append({"id": index + 1, "file_name": name, "width": cfg.width, "height": cfg.height})
+            screw_map = frame.meta["screw_id_map"]
+            assert isinstance(screw_map, np.ndarray)
+            voc_objects = []
+            for t in truth:
+                if t.box_xyxy is None or t.visible_pixels < cfg.min_visible_pixels:
+                    continue
+                crowd = t.visible_fraction < cfg.visible_fraction_threshold
+                n_crowd += int(crowd)
+                x1, y1, x2, y2 = t.box_xyxy
+                ann_id += 1
+                annotations.append({
+                    "id": ann_id,
+                    "image_id": index + 1,
+                    "category_id": t.class_id + 1,
+                    "bbox": [x1, y1, x2 - x1, y2 - y1],
+                    "area": float(t.visible_pixels),
+                    "iscrowd": int(crowd),
+                    "segmentation": _rle(screw_map == t.screw_id),
+                    "visible_fraction": round(t.visible_fraction, 4),
+                    "screw_id": t.screw_id,
+                    "position_base_m": [round(float(v), 6) for v in t.position_base_m],
+                    "axis_base": [round(float(v), 6) for v in t.axis_base],
+                })
+                voc_objects.append((t, crowd))
+            _voc_xml(name, cfg.width, cfg.height, voc_objects).write(
+                out / "Annotations" / f"{index:06d}.xml", encoding="utf-8", xml_declaration=False)
+            frames.append({"file_name": name, "view": view, "pack_seed": cell.seed,
+                           "T_base_camera": np.round(T, 9).tolist()})
+            if progress is not None:
+                progress(1)
+    finally:
+        if cell is not None:
+            cell.close()
+    intr = cell.intrinsics if cell is not None else None
+    assert intr is not None
+    coco = {
+        "info": {"description": "activescrew synthetic battery-pack screws", "seed": cfg.seed, "views": cfg.views},
+        "images": images,
+        "annotations": annotations,
+        "categories": COCO_CATEGORIES,
+    }
+    (out / "annotations.json").write_text(json.dumps(coco))
+    cameras = {**intr.to_dict(), "depth_scale": unit, "frames": frames}
+    (out / "cameras.json").write_text(json.dumps(cameras, indent=1))
+    return {"images": len(images), "annotations": len(annotations), "crowd": n_crowd, "out": str(out)}
+
+
+def _sample_view(cell: SimCell, view: str, rng: np.random.Generator) -> np.ndarray:
+    """Teleport the camera to a fresh view; top views favour horizontal surfaces (the paper's bias)."""
+    specs = cell.pack.screws
+    kinds = {s.name: s.kind for s in cell.pack.surfaces}
+    weights = np.array([1.0 if kinds.get(s.surface_name) == "horizontal" or view == "oblique" else 0.15
+                        for s in specs])
+    weights /= weights.sum()
+    for _ in range(30):
+        sid = int(rng.choice(len(specs), p=weights))
+        try:
+            T = cell.top_view_pose(sid, rng, tries=30) if view == "top" else cell.oblique_start_pose(sid, rng, tries=30)
+            cell.teleport_camera(T)
+            return T
+        except (UnreachablePose, CollisionError):
+            continue
+    raise UnreachablePose(f"no usable {view} view found for pack seed {cell.seed}")
+
+
+def with_size(cfg: DatasetConfig, size: str) -> DatasetConfig:
+    """``cfg`` with the image size parsed from ``WIDTHxHEIGHT``."""
+    try:
+        w, h = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--img-size must look like 640x480, got {size!r}") from None
+    return replace(cfg, width=w, height=h)

@@ -1,0 +1,145 @@
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from activescrew.active.config import ActiveLoopConfig
+from activescrew.active.loop import ActiveScrewDetector
+from activescrew.geometry.transforms import angle_between, rotation_angle
+from activescrew.hardware.safety import SafetyLimits
+from tests.active_fakes import FakeCamera, SceneDetector, oblique_setup
+
+
+def run_loop(scene, arm, camera=None, detector=None, config=None, limits=None):
+    camera = camera or FakeCamera(scene, arm)
+    detector = detector or SceneDetector(scene, arm)
+    loop = ActiveScrewDetector(detector, camera, arm, config or ActiveLoopConfig(), limits or arm.limits)
+    return loop.run()
+
+
+@pytest.mark.parametrize(("tilt", "view"), [(0.0, 30.0), (35.0, 45.0), (60.0, 25.0)])
+def test_loop_aligns_with_the_surface_normal(tilt, view):
+    scene, arm = oblique_setup(tilt, view)
+    result = run_loop(scene, arm)
+    assert result.outcome == "converged", result.message
+    assert len(result.iterations) <= 3
+    final_z = result.post_T_base_camera[:3, 2]
+    assert np.degrees(angle_between(final_z, -scene.normal)) < 1.0
+    # the first estimate saw the view angle; the last one is within tolerance
+    assert result.iterations[0].angle_error_deg > 10
+    assert result.iterations[-1].angle_error_deg < 1.0
+    # every screw in the aligned view is localised at its top centre
+    assert len(result.screws) >= 2
+    for screw in result.screws:
+        nearest = min(scene.screws, key=lambda c: np.linalg.norm(c - screw.position_base_m))
+        top = nearest + scene.height_m * scene.normal
+        assert np.linalg.norm(screw.position_base_m - top) < 0.0015
+        assert np.degrees(angle_between(screw.axis_base, scene.normal)) < 1.0
+    json_doc = result.to_json()
+    assert json_doc["converged"] is True and json_doc["outcome"] == "converged"
+    assert {"angle_error_deg", "normal_camera", "T_base_camera", "inliers", "ms"} <= set(json_doc["iterations"][0])
+    assert {"class", "score", "box_xyxy", "position_base_m", "axis_base"} <= set(json_doc["screws"][0])
+
+
+def test_target_is_the_screw_nearest_the_camera():
+    scene, arm = oblique_setup(0.0, 40.0)
+    result = run_loop(scene, arm, config=ActiveLoopConfig(max_iterations=1))
+    first = result.iterations[0]
+    T_camera_base = np.linalg.inv(first.T_base_camera)
+    depths = [(T_camera_base[:3, :3] @ c + T_camera_base[:3, 3])[2] for c in scene.screws]
+    chosen = first.target_position_base_m
+    nearest = scene.screws[int(np.argmin(depths))]
+    assert np.linalg.norm(chosen - nearest) < 0.01
+
+
+def test_no_detections_backs_off_then_reports_no_screws():
+    scene, arm = oblique_setup()
+    start = arm.tcp_pose()
+    detector = SceneDetector(scene, arm, empty=True)
+    result = run_loop(scene, arm, detector=detector, config=ActiveLoopConfig(no_screw_backoffs=1))
+    assert result.outcome == "no_screws" and result.screws == []
+    assert detector.calls == 2
+    # one back-off along -z of the camera, then nothing
+    moved = arm.tcp_pose()[:3, 3] - start[:3, 3]
+    assert np.linalg.norm(moved) == pytest.approx(0.10, abs=1e-6)
+    assert np.dot(moved, start[:3, 2]) == pytest.approx(-0.10, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    "corrupt", [lambda d: np.zeros_like(d), lambda d: np.full_like(d, np.nan)], ids=["zero", "nan"]
+)
+def test_missing_depth_reports_too_few_background_points_without_moving(corrupt):
+    scene, arm = oblique_setup()
+    camera = FakeCamera(scene, arm, depth_override=corrupt)
+    result = run_loop(scene, arm, camera=camera)
+    assert result.outcome == "too_few_background_points"
+    assert "margins tried: [10, 20, 40]" in result.message
+    assert arm.commands == []
+
+
+def test_box_at_the_image_border_is_handled():
+    scene, arm = oblique_setup(20.0, 35.0)
+    scene.screws = scene.screws[:1]
+    # shift the camera so the only screw is cut by the left edge of the image
+    T = arm.tcp_pose()
+    T[:3, 3] += T[:3, 0] * 0.21
+    arm._T = T
+    result = run_loop(scene, arm)
+    first_box = result.iterations[0].detections.boxes_xyxy[0]
+    assert first_box[0] == 0.0 and first_box[2] < 10
+    assert result.outcome == "converged", result.message
+    assert result.iterations[-1].centre_error_px < 12
+
+
+def test_move_refused_by_safety_limits_aborts_and_sends_nothing_more():
+    # the start view is at y = -0.28 m, the aligned pose at y = 0: outside this workspace
+    limits = SafetyLimits(workspace_min_m=(0.0, -0.5, 0.05), workspace_max_m=(1.0, -0.1, 1.0))
+    scene, arm = oblique_setup(35.0, 45.0, limits=limits)
+    result = run_loop(scene, arm, limits=limits)
+    assert result.outcome == "unsafe_motion"
+    assert "workspace" in result.message or "outside" in result.message
+    assert arm.stops == 1
+    sent = len(arm.commands)
+    assert sent <= 1  # the refused move raised before or at its first step
+    for T in arm.commands:
+        assert np.all(T[:3, 3] <= np.array(limits.workspace_max_m) + 1e-9)
+
+
+def test_camera_that_stops_delivering_frames_aborts_safely():
+    scene, arm = oblique_setup()
+    camera = FakeCamera(scene, arm, fail_after=1)
+    result = run_loop(scene, arm, camera=camera, config=ActiveLoopConfig(frame_retries=2))
+    assert result.outcome == "camera_failed"
+    assert camera.reads == 1 + 3  # the first frame, then three failed reads
+    commands_before_abort = len(arm.commands)
+    assert commands_before_abort > 0  # it moved once after the first frame ...
+    assert arm.stops == 1  # ... then stopped and sent nothing more
+    assert len(result.iterations) == 1
+
+
+def test_standoff_below_the_safety_minimum_is_refused():
+    scene, arm = oblique_setup()
+    result = run_loop(scene, arm, config=ActiveLoopConfig(standoff_m=0.05))
+    assert result.outcome == "unsafe_motion"
+    assert arm.commands == []
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    tilt=st.floats(0.0, 60.0),
+    view=st.floats(20.0, 60.0),
+    standoff=st.floats(0.1, 0.6),
+    seed=st.integers(0, 1000),
+)
+def test_no_command_outside_the_safety_limits(tilt, view, standoff, seed):
+    limits = SafetyLimits()
+    scene, arm = oblique_setup(tilt, view, seed=seed, limits=limits)
+    run_loop(scene, arm, config=ActiveLoopConfig(standoff_m=standoff, max_iterations=3), limits=limits)
+    previous = None
+    lo, hi = np.array(limits.workspace_min_m), np.array(limits.workspace_max_m)
+    for T in arm.commands:
+        assert np.all(T[:3, 3] >= lo - 1e-9) and np.all(T[:3, 3] <= hi + 1e-9)
+        if previous is not None:
+            assert np.linalg.norm(T[:3, 3] - previous[:3, 3]) <= limits.max_step_translation_m + 1e-9
+            assert rotation_angle(previous, T) <= limits.max_step_rotation_rad + 1e-9
+        previous = T

@@ -1,0 +1,56 @@
+"""The loop in the MuJoCo cell, with the detector double that reads the simulator's truth."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from activescrew.active.simulation import run_episode  # noqa: E402
+from activescrew.active.truth import SimTruthDetector  # noqa: E402
+from activescrew.cli import main  # noqa: E402
+from activescrew.sim import SimCell  # noqa: E402
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_loop_converges_in_simulation_with_truth_boxes(seed):
+    with SimCell(seed) as cell:
+        episode = run_episode(cell, SimTruthDetector(cell), seed)
+    result, truth = episode.result, episode.truth
+    assert result.outcome == "converged", result.message
+    assert len(result.iterations) <= 3
+    assert truth["final_angle_error_deg"] < 1.0
+    assert truth["target_position_error_mm"] < 2.0
+    assert truth["matched"] >= 0.8 * len(result.screws) > 0
+    # the start view was oblique: the first estimate of the angle error was large
+    assert result.iterations[0].angle_error_deg > 20
+
+
+def test_run_cli_writes_json_and_report(tmp_path):
+    out = tmp_path / "run.json"
+    code = main(
+        ["run", "--sim", "--seed", "1", "--truth-detector", "--json", str(out), "--report", str(tmp_path / "r")]
+    )
+    assert code == 0
+    doc = json.loads(out.read_text())
+    assert doc["converged"] is True and doc["outcome"] == "converged"
+    for it in doc["iterations"]:
+        assert {"angle_error_deg", "normal_camera", "T_base_camera", "inliers", "ms"} <= set(it)
+        assert np.asarray(it["T_base_camera"]).shape == (4, 4)
+    for screw in doc["screws"]:
+        assert {"class", "score", "box_xyxy", "position_base_m", "axis_base"} <= set(screw)
+        assert screw["class"] in ("hex_screw", "hex_nut")
+        assert abs(np.linalg.norm(screw["axis_base"]) - 1) < 1e-4
+    assert set(doc["truth"]) >= {"final_angle_error_deg", "target_position_error_mm", "screws"}
+    assert "truth" in doc["detector"]
+    html = (tmp_path / "r" / "report.html").read_text()
+    for image in (
+        "pre_detection.png",
+        "stage_otsu.png",
+        "stage_hull.png",
+        "plane.png",
+        "convergence.png",
+        "post_detection.png",
+    ):
+        assert image in html and (tmp_path / "r" / image).stat().st_size > 1000

@@ -1,0 +1,263 @@
+"""UR adapter against a fake injected at the ur_rtde boundary: calls recorded and checked."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from activescrew.geometry.transforms import (
+    make_transform,
+    pose_from_ur,
+    rotation_angle,
+    rotation_from_rotvec,
+)
+from activescrew.hardware.config import HandEyeCalibration, save_hand_eye
+from activescrew.hardware.interfaces import ArmError, UnreachablePose
+from activescrew.hardware.safety import SafetyLimits, UnsafeMotion
+from activescrew.hardware.ur import URArm, URConfig
+
+START = [0.5, 0.0, 0.5, math.pi, 0.0, 0.0]  # TCP pointing down
+
+
+class FakeRobot:
+    """One object standing in for both RTDEControlInterface and RTDEReceiveInterface."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[Any, ...]] = []
+        self.pose = list(START)
+        self.tcp_offset = [0.0] * 6
+        self.connected = True
+        self.protective = False
+        self.emergency = False
+        self.safety_mode = 1
+        self.protective_after_moves: int | None = None
+        self.ik_ok = True
+        self.raise_on: str | None = None
+
+    def _log(self, *call: Any) -> None:
+        self.calls.append(call)
+        if self.raise_on == call[0]:
+            raise RuntimeError("RTDE connection reset")
+
+    # receive side
+    def isConnected(self) -> bool:
+        self._log("isConnected")
+        return self.connected
+
+    def isProtectiveStopped(self) -> bool:
+        return self.protective
+
+    def isEmergencyStopped(self) -> bool:
+        return self.emergency
+
+    def getSafetyMode(self) -> int:
+        return self.safety_mode
+
+    def getActualTCPPose(self) -> list[float]:
+        self._log("getActualTCPPose")
+        return list(self.pose)
+
+    def getActualQ(self) -> list[float]:
+        return [0.0, -1.57, 1.57, -1.57, -1.57, 0.0]
+
+    # control side
+    def setTcp(self, pose: list[float]) -> bool:
+        self._log("setTcp", list(pose))
+        self.tcp_offset = list(pose)
+        return True
+
+    def getTCPOffset(self) -> list[float]:
+        return list(self.tcp_offset)
+
+    def isPoseWithinSafetyLimits(self, pose: list[float]) -> bool:
+        return True
+
+    def getInverseKinematicsHasSolution(self, pose: list[float]) -> bool:
+        return self.ik_ok
+
+    def moveL(self, pose: list[float], speed: float, accel: float, asynchronous: bool) -> bool:
+        self._log("moveL", list(pose), speed, accel, asynchronous)
+        moves = sum(c[0] == "moveL" for c in self.calls)
+        if self.protective_after_moves is not None and moves >= self.protective_after_moves:
+            self.protective, self.safety_mode = True, 3
+            return False
+        self.pose = list(pose)
+        return True
+
+    def stopL(self, a: float) -> None:
+        self._log("stopL", a)
+
+    def stopScript(self) -> None:
+        self._log("stopScript")
+
+    def disconnect(self) -> None:
+        self._log("disconnect")
+
+
+def _arm(robot: FakeRobot, **cfg: Any) -> URArm:
+    config = URConfig(host="192.0.2.10", **cfg)
+    arm = URArm(config, interfaces=lambda host, freq: (robot, robot))
+    arm.connect()
+    return arm
+
+
+def _moves(robot: FakeRobot) -> list[tuple[Any, ...]]:
+    return [c for c in robot.calls if c[0] == "moveL"]
+
+
+def test_no_default_host() -> None:
+    with pytest.raises(TypeError):
+        URConfig()  # type: ignore[call-arg]
+    with pytest.raises(ValueError, match="host"):
+        URConfig(host=" ")
+
+
+def test_tcp_offset_is_sent_and_pose_converted() -> None:
+    robot = FakeRobot()
+    T_flange_tcp = make_transform(translation=[0.0, 0.0, 0.15])
+    arm = _arm(robot, T_flange_tcp=T_flange_tcp)
+    assert robot.calls[[c[0] for c in robot.calls].index("setTcp")][1] == pytest.approx([0, 0, 0.15, 0, 0, 0])
+    T = arm.tcp_pose()
+    np.testing.assert_allclose(T[:3, 3], [0.5, 0.0, 0.5])
+    np.testing.assert_allclose(T[:3, 2], [0.0, 0.0, -1.0], atol=1e-12)  # rx = pi about x: z points down
+    np.testing.assert_allclose(arm.flange_pose()[:3, 3], [0.5, 0.0, 0.65], atol=1e-12)
+    assert arm.joint_positions().shape == (6,)
+
+
+def test_move_is_split_into_capped_movel_in_ur_convention() -> None:
+    robot = FakeRobot()
+    limits = SafetyLimits(max_step_translation_m=0.05, max_step_rotation_rad=math.radians(10), max_speed_m_s=0.08)
+    arm = _arm(robot, limits=limits, speed_m_s=0.5, acceleration_m_s2=0.1)
+    start = arm.tcp_pose()
+    target = start @ make_transform(rotation_from_rotvec([0, math.radians(40), 0]), [0.0, 0.3, 0.0])
+    result = arm.move_to(target)
+    moves = _moves(robot)
+    assert len(moves) == 6  # 0.3 m / 0.05 m binds (40 deg / 10 deg = 4)
+    previous = start
+    for _, pose, speed, accel, asynchronous in moves:
+        assert len(pose) == 6
+        assert speed == pytest.approx(0.08) and accel == pytest.approx(0.1) and asynchronous is False
+        T = pose_from_ur(pose)
+        assert np.linalg.norm(T[:3, 3] - previous[:3, 3]) <= 0.05 + 1e-9
+        assert rotation_angle(previous, T) <= math.radians(10) + 1e-7
+        previous = T
+    np.testing.assert_allclose(result.T_base_tcp, target, atol=1e-9)
+    assert not result.clamped  # the whole move was made, in capped segments
+
+
+def test_target_outside_workspace_sends_nothing() -> None:
+    robot = FakeRobot()
+    arm = _arm(robot)
+    with pytest.raises(UnsafeMotion, match="outside the workspace"):
+        arm.move_to(make_transform(rotation_from_rotvec([math.pi, 0, 0]), [0.5, 0.0, 3.0]))
+    with pytest.raises(UnsafeMotion):
+        arm.move_to(np.full((4, 4), np.nan))
+    assert _moves(robot) == []
+
+
+def test_protective_stop_latches() -> None:
+    robot = FakeRobot()
+    robot.protective_after_moves = 2
+    arm = _arm(robot)
+    target = arm.tcp_pose() @ make_transform(translation=[0.2, 0.0, 0.0])
+    with pytest.raises(ArmError, match="protective stop|not completed"):
+        arm.move_to(target)
+    n = len(_moves(robot))
+    assert n == 2
+    robot.protective, robot.safety_mode = False, 1  # cleared on the pendant: the adapter stays halted
+    for _ in range(3):
+        with pytest.raises(ArmError, match="halted"):
+            arm.move_to(target)
+    assert len(_moves(robot)) == n
+    assert arm.latched_fault is not None
+    arm.stop()  # stopping is still allowed
+    assert robot.calls[-1][0] == "stopL"
+
+
+@pytest.mark.parametrize(
+    "fault",
+    ["emergency", "safety_mode", "disconnected", "exception"],
+)
+def test_other_faults_latch_before_any_motion(fault: str) -> None:
+    robot = FakeRobot()
+    arm = _arm(robot)
+    if fault == "emergency":
+        robot.emergency = True
+    elif fault == "safety_mode":
+        robot.safety_mode = 5  # safeguard stop
+    elif fault == "disconnected":
+        robot.connected = False
+    else:
+        robot.raise_on = "isConnected"
+    with pytest.raises(ArmError):
+        arm.move_to(arm.tcp_pose() if fault != "exception" else np.eye(4))
+    robot.__init__()  # type: ignore[misc]  # everything healthy again
+    with pytest.raises(ArmError, match="halted"):
+        arm.move_to(make_transform(rotation_from_rotvec([math.pi, 0, 0]), [0.55, 0.0, 0.5]))
+    assert _moves(robot) == []
+
+
+def test_unreachable_pose_is_not_sent() -> None:
+    robot = FakeRobot()
+    robot.ik_ok = False
+    arm = _arm(robot)
+    with pytest.raises(UnreachablePose):
+        arm.move_to(arm.tcp_pose() @ make_transform(translation=[0.01, 0, 0]))
+    assert _moves(robot) == []
+
+
+def test_hand_eye_file_gives_T_tcp_camera(tmp_path) -> None:
+    T_flange_camera = make_transform(rotation_from_rotvec([0, 0, 0.1]), [0.03, -0.06, 0.05])
+    T_flange_tcp = make_transform(translation=[0.0, 0.0, 0.2])
+    path = save_hand_eye(tmp_path / "he.json", HandEyeCalibration.from_matrix(T_flange_camera, method="PARK"))
+    robot = FakeRobot()
+    arm = _arm(robot, T_flange_tcp=T_flange_tcp, hand_eye_file=path)
+    np.testing.assert_allclose(T_flange_tcp @ arm.T_tcp_camera, T_flange_camera, atol=1e-12)
+    np.testing.assert_allclose(arm.camera_pose(), arm.flange_pose() @ T_flange_camera, atol=1e-12)
+    with pytest.raises(ArmError, match="hand-eye"):
+        _ = _arm(FakeRobot()).T_tcp_camera
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"T_flange_camera": [[1, 0], [0, 1]]}')
+    with pytest.raises(ValueError, match="bad.json"):
+        URArm(URConfig(host="x", hand_eye_file=bad))
+
+
+def test_connect_failure_is_arm_error() -> None:
+    def refuse(host: str, freq: float) -> tuple[Any, Any]:
+        raise RuntimeError("connection refused")
+
+    with pytest.raises(ArmError, match="192.0.2.1"):
+        URArm(URConfig(host="192.0.2.1"), interfaces=refuse).connect()
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.tuples(*[st.floats(0.0, 1.0)] * 3),
+    st.tuples(*[st.floats(-2.5, 2.5)] * 3),
+)
+def test_every_movel_is_inside_the_limits(frac: tuple[float, float, float], rotvec: tuple[float, float, float]) -> None:
+    robot = FakeRobot()
+    limits = SafetyLimits(max_speed_m_s=0.07, max_acceleration_m_s2=0.25)
+    arm = _arm(robot, limits=limits, speed_m_s=1.0, acceleration_m_s2=3.0)
+    lo, hi = np.array(limits.workspace_min_m), np.array(limits.workspace_max_m)
+    target = make_transform(rotation_from_rotvec(rotvec), lo + np.array(frac) * (hi - lo))
+    start = arm.tcp_pose()
+    arm.move_to(target)
+    previous = start
+    for _, pose, speed, accel, _async in _moves(robot):
+        T = pose_from_ur(pose)
+        assert np.all(T[:3, 3] >= lo - 1e-12) and np.all(T[:3, 3] <= hi + 1e-12)
+        assert np.linalg.norm(T[:3, 3] - previous[:3, 3]) <= limits.max_step_translation_m + 1e-9
+        assert rotation_angle(previous, T) <= limits.max_step_rotation_rad + 1e-6
+        assert speed <= 0.07 and accel <= 0.25
+        previous = T
+    assert pose_error_mm(previous, target) < 1e-3  # reached: well inside the 1 mm, 0.2 deg tolerance
+
+
+def pose_error_mm(A: np.ndarray, B: np.ndarray) -> float:
+    return float(np.linalg.norm(A[:3, 3] - B[:3, 3]) * 1000 + np.degrees(rotation_angle(A, B)))
