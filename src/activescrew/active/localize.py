@@ -37,15 +37,21 @@ def box_centre_ray(box_xyxy: ArrayLike, intrinsics: Intrinsics) -> FloatArray:
 
 
 def box_depth_m(depth_m: NDArray[np.floating], box_xyxy: ArrayLike, min_depth_m: float = 0.1) -> float:
-    """Median valid depth in the central half of a box, m (inf when it has none)."""
+    """Median valid depth in the central half of a box, else in the whole box, m (inf when it has none).
+
+    Shiny heads seen head-on often have no depth at their centre (the D435 loses the pattern there).
+    """
     x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=float).reshape(4)
     w, h = x2 - x1, y2 - y1
     h_img, w_img = depth_m.shape
-    c0, c1 = int(max(x1 + w / 4, 0)), int(min(np.ceil(x2 - w / 4), w_img))
-    r0, r1 = int(max(y1 + h / 4, 0)), int(min(np.ceil(y2 - h / 4), h_img))
-    patch = np.asarray(depth_m[r0:r1, c0:c1], dtype=float)
-    valid = patch[np.isfinite(patch) & (patch >= min_depth_m)]
-    return float(np.median(valid)) if valid.size else float("inf")
+    for shrink in (0.25, 0.0):
+        c0, c1 = int(max(x1 + shrink * w, 0)), int(min(np.ceil(x2 - shrink * w), w_img))
+        r0, r1 = int(max(y1 + shrink * h, 0)), int(min(np.ceil(y2 - shrink * h), h_img))
+        patch = np.asarray(depth_m[r0:r1, c0:c1], dtype=float)
+        valid = patch[np.isfinite(patch) & (patch >= min_depth_m)]
+        if valid.size:
+            return float(np.median(valid))
+    return float("inf")
 
 
 def fit_screw(
@@ -66,8 +72,9 @@ def fit_screw(
     """Split, fit the background plane, and place the screw's top centre on the box-centre ray.
 
     The top is the ``top_percentile`` height (above the plane) of the screw part's points in the
-    central half of the box; the top centre is where the ray through the box centre meets the plane
-    raised by that height. Raises SegmentationError, TooFewPoints or PlaneFitError.
+    central half of the box (the whole hull when the centre has no depth); the top centre is where
+    the ray through the box centre meets the plane raised by that height. Raises SegmentationError,
+    TooFewPoints or PlaneFitError.
     """
     seg = segment_screw(rgb, box_xyxy, margin_px)
     points = depth_to_points(depth_m, intrinsics, seg.background_mask, min_depth_m, max_depth_m)
@@ -87,6 +94,8 @@ def fit_screw(
         True
     )
     screw_points = depth_to_points(depth_m, intrinsics, seg.screw_mask & central, min_depth_m, max_depth_m)
+    if len(screw_points) == 0:  # no depth at the head's centre (specular): use the rest of the hull
+        screw_points = depth_to_points(depth_m, intrinsics, seg.screw_mask, min_depth_m, max_depth_m)
     heights = plane.distances(screw_points) if len(screw_points) else np.zeros(0)
     heights = heights[heights > 0]
     head_height = float(np.percentile(heights, top_percentile)) if heights.size else 0.0

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from activescrew.active.config import ActiveLoopConfig
-from activescrew.active.localize import ScrewFit, TooFewPoints, box_centre_ray, box_depth_m, fit_screw
+from activescrew.active.localize import ScrewFit, TooFewPoints, box_depth_m, fit_screw
 from activescrew.active.records import Detections2D, IterationRecord, LocalizedScrew, LoopResult
 from activescrew.geometry.plane import PlaneFitError
 from activescrew.geometry.transforms import (
@@ -39,8 +39,9 @@ log = logging.getLogger(__name__)
 
 # Two boxes whose screw depths differ by less than this are tied for "nearest to the arm", m.
 _DEPTH_TIE_M = 0.005
-# A detection this close (m, base frame) to the previous target estimate is the same screw.
-_TRACK_RADIUS_M = 0.02
+# A box whose centre is within its own size (or this many px) of where the previous target estimate
+# projects is the same screw.
+_TRACK_RADIUS_PX = 20.0
 
 
 class ScrewDetector(Protocol):
@@ -194,8 +195,8 @@ class ActiveScrewDetector:
     ) -> int:
         """b_min: the box whose screw is nearest the camera; ties broken by distance to the image centre.
 
-        After the first iteration the screw nearest the previous target estimate is kept, so a move
-        that brings another screw closer does not switch targets.
+        After the first iteration the box where the previous target estimate projects is kept, so a
+        move that brings another screw closer does not switch targets.
         """
         k = frame.intrinsics
         depths = np.array([box_depth_m(frame.depth_m, b, self.config.min_depth_m) for b in detections.boxes_xyxy])
@@ -204,14 +205,15 @@ class ActiveScrewDetector:
         )
         centre_dist = np.hypot(centres[:, 0], centres[:, 1])
         if previous_target is not None:
-            finite = np.isfinite(depths)
-            if finite.any():
-                rays = np.array([box_centre_ray(b, k) for b in detections.boxes_xyxy])
-                estimates = transform_points(T_base_camera, rays * np.where(finite, depths, 0)[:, None])
-                dist = np.linalg.norm(estimates - previous_target, axis=1)
-                dist[~finite] = np.inf
+            # track in the image: the box nearest to where the previous estimate projects
+            p = transform_points(invert(T_base_camera), previous_target)
+            if p[2] > 0:
+                uv = np.array([k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy])
+                boxes = detections.boxes_xyxy
+                size = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+                dist = np.hypot(centres[:, 0] + k.cx - uv[0], centres[:, 1] + k.cy - uv[1])
                 best = int(np.argmin(dist))
-                if dist[best] < _TRACK_RADIUS_M:
+                if dist[best] < max(float(size[best]), _TRACK_RADIUS_PX):
                     return best
         if not np.isfinite(depths).any():
             return int(np.argmin(centre_dist))
