@@ -27,6 +27,8 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("eval", "activescrew.detection.commands", "COCO mAP/mAP50/mAP75 of a detector checkpoint"),
     ("detect", "activescrew.detection.commands", "detect screws in images and draw the boxes"),
     ("export", "activescrew.detection.commands", "export a detector checkpoint to ONNX"),
+    ("ros", "activescrew.ros.commands", "ROS 2 node: screw detection and localisation"),
+    ("map", "activescrew.mapping.commands", "scan the whole pack and build the screw map"),
 ]
 
 

@@ -1,0 +1,156 @@
+"""Inference latency of our YOLOX vs the reference implementation (pixeltable-yolox), batch 1, CPU.
+
+Backends per model and input size, all with the same (random, seeded) weights:
+  * ours eager fp32         - ``model(x)`` under ``torch.inference_mode``
+  * ours eager fp32 fused   - BatchNorm folded into the convs (what ``Detector`` runs by default)
+  * ours bf16 channels_last - fused, CPU bf16 autocast, NHWC
+  * ONNX Runtime            - ``export_onnx`` file, CPUExecutionProvider
+  * reference eager fp32    - pixeltable-yolox ``YoloxModule`` forward
+
+Prints a Markdown table of median (and min) milliseconds over ``--runs`` rounds after ``--warmup`` runs;
+the backends are interleaved round by round; "reference / ORT" is the median of the per-round ratios.
+Network forward only (no letterbox/NMS). Needs the ``bench`` and ``onnx`` extras.
+
+    python benchmarks/inference.py [--models yolox-nano,yolox-tiny,yolox-s] [--sizes 416,640]
+        [--runs 10] [--warmup 3] [--threads 2] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from contextlib import nullcontext
+from pathlib import Path
+
+import torch
+
+
+def interleaved_ms(fns: dict[str, Callable[[], object]], runs: int, warmup: int) -> dict[str, list[float]]:
+    """Time every backend once per round, round after round: on a shared CPU, load spikes then hit all
+    backends alike instead of whichever happened to run during the spike."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(runs):
+        for key, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[key].append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def reference_model(name: str, num_classes: int) -> torch.nn.Module:
+    from yolox.config import YoloxConfig
+
+    cfg = YoloxConfig.get_named_config(name)
+    if cfg is None:
+        raise SystemExit(f"the reference implementation has no model {name!r}")
+    cfg.num_classes = num_classes
+    return cfg.get_model().eval()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--models", default="yolox-nano,yolox-tiny,yolox-s")
+    parser.add_argument("--sizes", default="416,640", help="square input sides, px")
+    parser.add_argument("--runs", type=int, default=10)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2, help="torch and ONNX Runtime intra-op threads")
+    parser.add_argument("--num-classes", type=int, default=2)
+    parser.add_argument("--no-reference", action="store_true", help="skip pixeltable-yolox")
+    parser.add_argument("--json", action="store_true", help="also print the rows as JSON")
+    args = parser.parse_args(argv)
+
+    from activescrew.detection.detector import OnnxModel
+    from activescrew.detection.export import export_onnx
+    from activescrew.detection.models import build_model, fused_for_inference
+
+    torch.set_num_threads(args.threads)
+    bf16_ok = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.models.split(","):
+            torch.manual_seed(0)
+            ours = build_model(name, args.num_classes).eval()
+            fused = fused_for_inference(ours)
+            fused_cl = fused_for_inference(ours).to(memory_format=torch.channels_last)
+            ref = None
+            if not args.no_reference:
+                ref = reference_model(name, args.num_classes)
+                ref.load_state_dict(ours.state_dict(), strict=True)
+            for size in (int(s) for s in args.sizes.split(",")):
+                x = torch.rand(1, 3, size, size) * 255
+                x_cl = x.contiguous(memory_format=torch.channels_last)
+                onnx_path = export_onnx(ours, Path(tmp) / f"{name}-{size}.onnx", input_size=(size, size))
+                ort = OnnxModel(onnx_path, num_threads=args.threads)
+
+                def run(
+                    model: torch.nn.Module, inp: torch.Tensor, bf16: bool = False
+                ) -> Callable[[], object]:
+                    def fn() -> object:
+                        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else nullcontext()
+                        with torch.inference_mode(), ctx:
+                            return model(inp)
+
+                    return fn
+
+                fns: dict[str, Callable[[], object]] = {
+                    "eager_fp32": run(ours, x),
+                    "eager_fp32_fused": run(fused, x),
+                }
+                if bf16_ok:
+                    fns["bf16_channels_last"] = run(fused_cl, x_cl, True)
+                fns["onnxruntime"] = lambda ort=ort, x=x: ort(x)
+                if ref is not None:
+                    fns["reference"] = run(ref, x)
+                times = interleaved_ms(fns, args.runs, args.warmup)
+                row: dict[str, object] = {"model": name, "size": size}
+                for key, values in times.items():
+                    row[f"{key}_ms"] = statistics.median(values)
+                    row[f"{key}_min_ms"] = min(values)
+                if ref is not None:
+                    row["reference_over_ort"] = statistics.median(
+                        r / o for r, o in zip(times["reference"], times["onnxruntime"], strict=True)
+                    )
+                rows.append(row)
+                print(f"done {name} {size}", file=sys.stderr, flush=True)
+
+    cols = [
+        ("model", "model"),
+        ("size", "input px"),
+        ("eager_fp32_ms", "ours eager fp32"),
+        ("eager_fp32_fused_ms", "ours eager fp32 fused"),
+        ("bf16_channels_last_ms", "ours bf16 + channels_last"),
+        ("onnxruntime_ms", "ONNX Runtime"),
+        ("onnxruntime_min_ms", "ONNX Runtime (min)"),
+        ("reference_ms", "reference eager fp32"),
+        ("reference_min_ms", "reference (min)"),
+        ("reference_over_ort", "reference / ORT"),
+    ]
+    cols = [c for c in cols if any(c[0] in r for r in rows)]
+    print(f"\nmedian ms, batch 1, {args.threads} threads, {args.runs} rounds after {args.warmup} warm-up\n")
+    print("| " + " | ".join(title for _, title in cols) + " |")
+    print("|" + "|".join("---" for _ in cols) + "|")
+    for r in rows:
+        cells = []
+        for key, _ in cols:
+            v = r.get(key, "")
+            cells.append(
+                f"{v:.2f}x" if key == "reference_over_ort" else f"{v:.1f}" if isinstance(v, float) else str(v)
+            )
+        print("| " + " | ".join(cells) + " |")
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""Whole-pack screw map on held-out simulated packs: recall, precision, errors and cycle time per screw.
+
+    .venv/bin/python benchmarks/mapping.py [--packs 3] [--first-seed 10000] [--weights W] [--json OUT]
+
+Without ``--weights`` the detector is the simulator-truth double (``SimTruthDetector``: the true
+boxes of screws at least 30 % visible), which isolates planning, the active loop and fusion from
+the network. A match is the same class within 5 mm (one-to-one, closest first). Arm motion is the
+simulated UR10e's joint motion under the default safety limits (joint speed cap 0.5 rad/s; the
+same joint moves at the UR10e's top joint speeds are shown too); perception is measured wall time
+on this machine (rendering counts as "capture").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TARGETS = {"recall": 0.99, "precision": 0.99, "median_position_error_mm": 1.5, "median_axis_error_deg": 1.0}
+
+
+def run_pack(seed: int, weights: str | None, conf: float) -> dict[str, Any]:
+    from activescrew.mapping.simulation import map_simulated_pack
+    from activescrew.sim import SimCell
+
+    t0 = time.perf_counter()
+    with SimCell(seed) as cell:
+        if weights:
+            from activescrew.active.commands import load_detector
+
+            detector, _ = load_detector(weights, conf)
+        else:
+            from activescrew.active.truth import SimTruthDetector
+
+            detector = SimTruthDetector(cell)
+        result, truth = map_simulated_pack(cell, detector)
+    cycle = result.cycle()
+    return {
+        "seed": seed,
+        "wall_s": round(time.perf_counter() - t0, 2),
+        **{k: truth[k] for k in ("recall", "precision", "median_position_error_mm", "median_axis_error_deg")},
+        "truth_screws": truth["truth_screws"],
+        "map_screws": truth["map_screws"],
+        "missed_surfaces": truth["missed_surfaces"],
+        "cycle": cycle,
+        "skipped_viewpoints": len(result.skipped_viewpoints),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--packs", type=int, default=3, help="held-out packs (3)")
+    parser.add_argument("--first-seed", type=int, default=10_000, help="first pack seed (10000, held out)")
+    parser.add_argument("--weights", help="detector checkpoint; default: the simulator-truth detector double")
+    parser.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold (0.25)")
+    parser.add_argument("--json", dest="json_out", help="write the rows and the summary here")
+    args = parser.parse_args(argv)
+    if args.first_seed < 10_000:
+        print("note: seeds below 10000 overlap the training packs", file=sys.stderr)
+    label = (
+        f"YOLOX checkpoint {args.weights}"
+        if args.weights
+        else "simulator-truth detector double (not a network)"
+    )
+    rows = []
+    for i in range(args.packs):
+        row = run_pack(args.first_seed + i, args.weights, args.conf)
+        rows.append(row)
+        print(
+            f"pack {row['seed']}: {row['map_screws']}/{row['truth_screws']} screws, {row['wall_s']} s wall",
+            file=sys.stderr,
+        )
+
+    print(f"Whole-pack map, {label}, packs {args.first_seed}..{args.first_seed + args.packs - 1}\n")
+    print(
+        "| pack | screws (truth / map) | recall | precision | median pos. err. (mm) | median axis err. (deg) "
+        "| unaligned | cycle per screw (s) |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['seed']} | {r['truth_screws']} / {r['map_screws']} "
+            f"| {r['recall']:.3f} | {r['precision']:.3f} "
+            f"| {r['median_position_error_mm']:.2f} | {r['median_axis_error_deg']:.2f} "
+            f"| {r['cycle']['unresolved']} | {r['cycle']['per_screw_s']:.2f} |"
+        )
+    n_truth = sum(r["truth_screws"] for r in rows)
+    n_map = sum(r["map_screws"] for r in rows)
+    summary = {
+        "recall": float(np.sum([r["recall"] * r["truth_screws"] for r in rows]) / n_truth),
+        "precision": float(np.sum([r["precision"] * r["map_screws"] for r in rows]) / n_map),
+        "median_position_error_mm": float(np.median([r["median_position_error_mm"] for r in rows])),
+        "median_axis_error_deg": float(np.median([r["median_axis_error_deg"] for r in rows])),
+    }
+    print("\n| figure | measured | target | met |")
+    print("|---|---|---|---|")
+    for key, target in TARGETS.items():
+        value = summary[key]
+        met = value >= target if key in ("recall", "precision") else value <= target
+        print(
+            f"| {key} (pooled recall/precision, median of pack medians) | {value:.3f} | {target} | "
+            f"{'yes' if met else 'no'} |"
+        )
+    screws = max(n_map, 1)
+    parts: dict[str, float] = {}
+    for r in rows:
+        c = r["cycle"]
+        for k, v in c["motion_s"].items():
+            parts[f"arm motion: {k}"] = parts.get(f"arm motion: {k}", 0.0) + v
+        for k, v in c["perception_s"].items():
+            parts[f"perception: {k}"] = parts.get(f"perception: {k}", 0.0) + v
+    full = sum(sum(r["cycle"]["motion_at_ur10e_top_speed_s"].values()) for r in rows)
+    print("\n| cycle time part | s per screw |")
+    print("|---|---|")
+    for k, v in parts.items():
+        print(f"| {k} | {v / screws:.3f} |")
+    print(f"| **total** | **{sum(parts.values()) / screws:.3f}** |")
+    print(
+        f"| (arm motion at the UR10e's top joint speeds instead of the 0.5 rad/s cap) | {full / screws:.3f} |"
+    )
+    views = sum(r["cycle"]["views"] for r in rows)
+    loops = sum(r["cycle"]["active_loops"] for r in rows)
+    print(
+        f"\n{views / len(rows):.1f} captures and {loops / len(rows):.1f} active-loop runs per pack; "
+        f"{sum(r['skipped_viewpoints'] for r in rows)} scan viewpoints skipped in all"
+    )
+    if args.json_out:
+        Path(args.json_out).write_text(
+            json.dumps({"detector": label, "rows": rows, "summary": summary}, indent=1)
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,221 @@
+"""Checkpoints: our safetensors + JSON pair, and the official Megvii YOLOX ``.pth`` files.
+
+No pickle is executed: official files are read with ``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from activescrew.detection.models import MODEL_SPECS, YOLOX, build_model, canonical_name
+
+log = logging.getLogger(__name__)
+
+FORMAT = "activescrew-yolox"
+FORMAT_VERSION = 1
+_CLS_PREFIX = "head.cls_preds."
+
+
+@dataclass(frozen=True)
+class OfficialLoadReport:
+    """What ``load_official_checkpoint`` did."""
+
+    path: str  # the checkpoint file read
+    model_name: str  # e.g. "yolox-s", given or inferred from the tensor shapes
+    checkpoint_num_classes: int  # classes the checkpoint was trained for (80 for the COCO weights)
+    num_classes: int  # classes of the returned model
+    reinitialized: tuple[str, ...]  # state-dict keys that were freshly initialised instead of loaded
+    message: str  # one line for the user
+
+
+def _stem(path: str | os.PathLike[str]) -> Path:
+    p = Path(path)
+    return p.with_suffix("") if p.suffix in (".safetensors", ".json") else p
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _unwrap(model: nn.Module) -> YOLOX:
+    inner = getattr(model, "module", model)  # DistributedDataParallel / EMA wrappers
+    if not isinstance(inner, YOLOX):
+        raise TypeError(f"expected a YOLOX model, got {type(model).__name__}")
+    return inner
+
+
+def save_checkpoint(
+    path_stem: str | os.PathLike[str], model: nn.Module, meta: dict[str, Any]
+) -> tuple[Path, Path]:
+    """Write ``<stem>.safetensors`` (weights) and ``<stem>.json`` (model name, class names, input size,
+    channel order, training config from ``meta``), each atomically. Returns both paths.
+
+    ``meta`` keys used by ``Detector``: ``class_names`` (list[str]), ``input_size`` ((h, w) px),
+    ``channel_order`` ("rgb" default); any other JSON-serialisable keys are stored as given.
+    """
+    from safetensors.torch import save
+
+    net = _unwrap(model)
+    stem = _stem(path_stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    info: dict[str, Any] = {"channel_order": "rgb", **meta}
+    info.update(format=FORMAT, format_version=FORMAT_VERSION, model=net.name, num_classes=net.num_classes)
+    names = info.get("class_names")
+    if names is not None and (not isinstance(names, list | tuple) or len(names) != net.num_classes):
+        raise ValueError(f"meta['class_names'] must list {net.num_classes} names, got {names!r}")
+    if info["channel_order"] not in ("rgb", "bgr"):
+        raise ValueError(f"meta['channel_order'] must be 'rgb' or 'bgr', got {info['channel_order']!r}")
+    try:
+        text = json.dumps(info, indent=2, sort_keys=True)
+    except TypeError as exc:
+        raise ValueError(f"checkpoint meta is not JSON-serialisable: {exc}") from exc
+    tensors = {k: v.detach().to("cpu").contiguous() for k, v in net.state_dict().items()}
+    weights = stem.with_suffix(".safetensors")
+    sidecar = stem.with_suffix(".json")
+    _atomic_write_bytes(weights, save(tensors, metadata={"format": FORMAT, "model": net.name}))
+    _atomic_write_bytes(sidecar, (text + "\n").encode())
+    return weights, sidecar
+
+
+def read_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The JSON sidecar of one of our checkpoints (``path`` is the stem, the .json or the .safetensors)."""
+    sidecar = _stem(path).with_suffix(".json")
+    if not sidecar.is_file():
+        raise FileNotFoundError(f"checkpoint metadata {sidecar} not found")
+    try:
+        meta = json.loads(sidecar.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{sidecar}: invalid JSON: {exc}") from exc
+    for key in ("model", "num_classes"):
+        if key not in meta:
+            raise ValueError(f"{sidecar}: missing field {key!r}")
+    meta.setdefault("class_names", [f"class_{i}" for i in range(int(meta["num_classes"]))])
+    meta.setdefault("channel_order", "rgb")
+    return dict(meta)
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], device: str | torch.device = "cpu"
+) -> tuple[YOLOX, dict[str, Any]]:
+    """Load one of our checkpoints; returns the model (eval mode) and its metadata dict."""
+    from safetensors.torch import load_file
+
+    meta = read_meta(path)
+    weights = _stem(path).with_suffix(".safetensors")
+    if not weights.is_file():
+        raise FileNotFoundError(f"checkpoint weights {weights} not found")
+    model = build_model(str(meta["model"]), int(meta["num_classes"]))
+    state = load_file(str(weights), device=str(device))
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise ValueError(f"{weights}: does not match model {meta['model']!r}: {exc}") from exc
+    return model.to(device).eval(), meta
+
+
+def read_state_dict(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
+    """Tensors of an official ``.pth`` (``{"model": state_dict, ...}`` or a bare state dict) or a
+    ``.safetensors`` file, without executing pickled code."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint {p} not found")
+    if p.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        state: Any = load_file(str(p))
+    else:
+        try:
+            state = torch.load(p, map_location="cpu", weights_only=True)
+        except Exception as exc:  # UnpicklingError and friends: name the file, keep the cause
+            raise ValueError(f"{p}: cannot be read as a tensor-only PyTorch checkpoint: {exc}") from exc
+    if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
+        state = state["model"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"{p}: no state dict found (expected a 'model' entry of tensors)")
+    return {re.sub(r"^module\.", "", k): v for k, v in state.items()}
+
+
+def infer_model_name(state: dict[str, torch.Tensor]) -> str:
+    """Which YOLOX variant a state dict belongs to, from its tensor shapes."""
+    if "backbone.out1_cbl.conv.weight" in state:
+        return "yolox-darknet53"
+    key = "backbone.backbone.stem.conv.conv.weight"
+    if key not in state:
+        raise ValueError(f"not a YOLOX state dict: key {key!r} missing")
+    base = int(state[key].shape[0])
+    n_dark3 = len({k.split(".")[5] for k in state if k.startswith("backbone.backbone.dark3.1.m.")})
+    depthwise = any(k.startswith("backbone.backbone.dark2.0.dconv.") for k in state)
+    for name, spec in MODEL_SPECS.items():
+        if spec.darknet53:
+            continue
+        n = 3 * max(round(spec.depth * 3), 1)
+        if int(spec.width * 64) == base and n == n_dark3 and spec.depthwise == depthwise:
+            return name
+    raise ValueError(
+        f"no known YOLOX size has stem width {base}, {n_dark3} dark3 bottlenecks, depthwise={depthwise}"
+    )
+
+
+def load_official_checkpoint(
+    path: str | os.PathLike[str], num_classes: int, name: str | None = None
+) -> tuple[YOLOX, OfficialLoadReport]:
+    """Build a YOLOX and load an official Megvii checkpoint (e.g. the COCO ``yolox_s.pth``) into it.
+
+    ``name`` is inferred from the tensor shapes when None. If the checkpoint's class count differs from
+    ``num_classes``, the class-prediction convs ``head.cls_preds.*`` are re-initialised (warned about
+    and listed in the report); everything else must match exactly. The model is returned in eval mode.
+    The official COCO weights expect BGR input (record ``channel_order="bgr"`` when fine-tuning from them
+    without further training, see ``Detector``).
+    """
+    state = read_state_dict(path)
+    inferred = infer_model_name(state)
+    model_name = canonical_name(name) if name is not None else inferred
+    if model_name != inferred:
+        raise ValueError(f"{path}: checkpoint has the shapes of {inferred!r}, not {model_name!r}")
+    ckpt_classes = int(state["head.cls_preds.0.weight"].shape[0])
+    model = build_model(model_name, num_classes)
+    reinit: tuple[str, ...] = ()
+    try:
+        if ckpt_classes == num_classes:
+            model.load_state_dict(state, strict=True)
+        else:
+            reinit = tuple(sorted(k for k in state if k.startswith(_CLS_PREFIX)))
+            kept = {k: v for k, v in state.items() if not k.startswith(_CLS_PREFIX)}
+            result = model.load_state_dict(kept, strict=False)
+            missing = set(result.missing_keys) - set(reinit)
+            if missing or result.unexpected_keys:
+                raise RuntimeError(
+                    f"missing keys {sorted(missing)}, unexpected keys {result.unexpected_keys}"
+                )
+    except RuntimeError as exc:
+        raise ValueError(f"{path}: does not match {model_name!r}: {exc}") from exc
+    if reinit:
+        message = (
+            f"{Path(path).name}: checkpoint has {ckpt_classes} classes, model has {num_classes}: "
+            f"class predictions (head.cls_preds.*) re-initialised, all other weights loaded"
+        )
+        warnings.warn(message, UserWarning, stacklevel=2)
+        log.warning(message)
+    else:
+        message = f"{Path(path).name}: all {len(state)} tensors loaded into {model_name}"
+    report = OfficialLoadReport(str(path), model_name, ckpt_classes, num_classes, reinit, message)
+    return model.eval(), report

@@ -1,0 +1,188 @@
+"""``activescrew train | eval | detect | export``: the detector's command line.
+
+Heavy imports (torch, the model) happen inside the ``run_*`` functions so that ``--help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+# CLI flag -> TrainConfig field, for the flags that map one to one
+_TRAIN_FLAGS = {
+    "data": "data", "val_data": "val_data", "format": "format", "skip_bad": "skip_bad", "model": "model",
+    "weights": "weights", "out": "out", "epochs": "epochs", "batch": "batch_size", "img_size": "img_size",
+    "lr_per_image": "lr_per_image", "box_loss": "box_loss", "radial": "radial", "device": "device",
+    "precision": "precision", "workers": "workers", "seed": "seed", "no_aug_epochs": "no_aug_epochs",
+    "warmup_epochs": "warmup_epochs", "multiscale_range": "multiscale_range", "eval_interval": "eval_interval",
+    "threads": "threads", "channel_order": "channel_order", "val_fraction": "val_fraction",
+}
+
+
+def configure_train(parser: argparse.ArgumentParser) -> None:
+    from activescrew.detection.engine.config import TrainConfig
+
+    d = TrainConfig()
+    p = parser.add_argument
+    p("--data", help="dataset folder (LabelImg VOC, YOLO with data.yaml, or COCO annotations.json)")
+    p("--val-data", help="separate validation folder (default: a seeded 9:1 split of --data)")
+    p("--format", choices=["voc", "yolo", "coco"], help="dataset format (default: detected)")
+    p("--skip-bad", action="store_true", default=None, help="skip unreadable images / unknown classes")
+    p("--model", help=f"YOLOX variant (default {d.model})")
+    p("--weights", help="start from an official .pth or our .safetensors checkpoint")
+    p("--out", help=f"run folder (default {d.out})")
+    p("--epochs", type=int, help=f"epochs (default {d.epochs}; with --resume: the new total)")
+    p("--batch", type=int, help=f"total batch size (default {d.batch_size})")
+    p("--img-size", type=int, help=f"square input size, px, multiple of 32 (default {d.img_size})")
+    p("--lr-per-image", type=float, help=f"lr per image; lr = this * batch (default {d.lr_per_image:g})")
+    p("--box-loss", choices=["iou", "giou", "diou", "ciou", "logpolar"], help=f"box loss (default {d.box_loss})")
+    p("--radial", choices=["log", "linear"], help=f"LogPolar radius: log or linear (default {d.radial})")
+    p("--resume", metavar="RUN", help="continue the run in folder RUN exactly where it stopped")
+    p("--device", help="cpu, cuda, cuda:N or auto (default auto)")
+    p("--precision", choices=["auto", "fp32", "bf16", "fp16"],
+      help="default auto: bf16 on CPUs with bf16, fp16 on CUDA")
+    p("--workers", type=int, help=f"data loader processes (default {d.workers})")
+    p("--seed", type=int, help=f"seed of split, augmentation and init (default {d.seed})")
+    p("--no-aug-epochs", type=int, help=f"final epochs without Mosaic/MixUp, L1 on (default {d.no_aug_epochs})")
+    p("--warmup-epochs", type=int, help=f"lr warm-up epochs (default {d.warmup_epochs})")
+    p("--multiscale-range", type=int, help=f"multi-scale +- range * 32 px, 0 = off (default {d.multiscale_range})")
+    p("--eval-interval", type=int, help=f"epochs between evaluations (default {d.eval_interval})")
+    p("--val-fraction", type=float, help=f"validation share of the split (default {d.val_fraction})")
+    p("--threads", type=int, help="torch CPU threads (default: torch's)")
+    p("--channel-order", choices=["rgb", "bgr"], help="input channel order (default rgb; bgr for official weights)")
+    p("--no-ema", action="store_true", help="do not keep an EMA of the weights")
+    p("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from activescrew.detection.engine.config import TrainConfig
+    from activescrew.detection.engine.trainer import train
+
+    given = {field: getattr(args, flag) for flag, field in _TRAIN_FLAGS.items() if getattr(args, flag) is not None}
+    if args.no_ema:
+        given["ema"] = False
+    if args.resume:
+        run = Path(args.resume)
+        if not (run / "config.json").is_file():
+            print(f"error: {run / 'config.json'} not found; --resume needs a run folder", file=sys.stderr)
+            return 2
+        cfg = TrainConfig.load(run / "config.json")
+        changed = {k: v for k, v in given.items() if k not in ("epochs", "out", "workers", "threads", "device")
+                   and getattr(cfg, k) != v}
+        if changed:
+            print(f"warning: --resume keeps the run's settings; ignoring {sorted(changed)}", file=sys.stderr)
+        cfg = cfg.replace(**{k: v for k, v in given.items() if k in ("epochs", "workers", "threads", "device")})
+        cfg = cfg.replace(out=str(run))
+    else:
+        if not given.get("data"):
+            print("error: --data is required (or --resume RUN)", file=sys.stderr)
+            return 2
+        if given.get("weights", "").endswith((".pth", ".pt")) and "channel_order" not in given:
+            given["channel_order"] = "bgr"  # the official COCO weights were trained on BGR input
+        cfg = TrainConfig(**given)
+    metrics = train(cfg, resume=args.resume, progress=not args.no_progress)
+    if metrics:
+        from activescrew.detection.evaluate import format_table
+
+        print(format_table(metrics))
+    print(f"run folder: {cfg.out}")
+    return 0
+
+
+def configure_eval(parser: argparse.ArgumentParser) -> None:
+    p = parser.add_argument
+    p("--data", required=True, help="dataset folder")
+    p("--weights", required=True, help="checkpoint (.safetensors/.json stem) or .onnx")
+    p("--json", metavar="OUT", help="write the metrics (mAP, mAP50, mAP75 as fractions, per class) to OUT")
+    p("--format", choices=["voc", "yolo", "coco"], help="dataset format (default: detected)")
+    p("--split", choices=["val", "train", "all"], default="val",
+      help="which images: the seeded validation split (default, as in training), train, or all")
+    p("--seed", type=int, default=0, help="split seed used in training (default 0)")
+    p("--val-fraction", type=float, default=0.1, help="validation share of the split (default 0.1)")
+    p("--skip-bad", action="store_true", help="skip unreadable images / unknown classes")
+    p("--conf", type=float, default=0.001, help="score threshold for mAP (default 0.001)")
+    p("--nms", type=float, default=0.65, help="NMS IoU (default 0.65)")
+    p("--operating-conf", type=float, default=0.5, help="score threshold for precision/recall (default 0.5)")
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from activescrew.detection.data.dataset import load_dataset, read_rgb, samples_to_coco
+    from activescrew.detection.detector import Detector
+    from activescrew.detection.evaluate import coco_map, format_table
+
+    det = Detector.from_checkpoint(args.weights, conf_threshold=args.conf, nms_iou=args.nms)
+    data = load_dataset(args.data, args.format, args.skip_bad, class_names=det.class_names,
+                        val_fraction=args.val_fraction, seed=args.seed)
+    samples = {"val": data.val, "train": data.train, "all": data.train + data.val}[args.split]
+    preds: list[dict[str, Any]] = []
+    for i, s in enumerate(samples, start=1):
+        r = det.detect(read_rgb(s.image_path))
+        for b, sc, lab in zip(r.boxes_xyxy.tolist(), r.scores.tolist(), r.labels.tolist(), strict=True):
+            preds.append({"image_id": i, "category_id": int(lab) + 1,
+                          "bbox": [b[0], b[1], b[2] - b[0], b[3] - b[1]], "score": float(sc)})
+    metrics = coco_map(samples_to_coco(samples, data.class_names), preds, score_threshold=args.operating_conf)
+    print(f"{len(samples)} images ({args.split} split of {args.data})")
+    print(format_table(metrics))
+    if args.json:
+        out = {k: v for k, v in metrics.items() if k != "pr_curves"}
+        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    return 0
+
+
+def configure_detect(parser: argparse.ArgumentParser) -> None:
+    p = parser.add_argument
+    p("--weights", required=True, help="checkpoint (.safetensors/.json stem) or .onnx")
+    p("images", nargs="+", help="image files")
+    p("--out", required=True, help="folder for the annotated images")
+    p("--json", action="store_true", help="also write detections.json (boxes xyxy px, scores, classes)")
+    p("--conf", type=float, default=0.25, help="score threshold (default 0.25)")
+    p("--nms", type=float, default=0.45, help="NMS IoU (default 0.45)")
+
+
+def run_detect(args: argparse.Namespace) -> int:
+    import cv2
+
+    from activescrew.detection.data.dataset import read_rgb
+    from activescrew.detection.detector import Detector
+
+    det = Detector.from_checkpoint(args.weights, conf_threshold=args.conf, nms_iou=args.nms)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    records = []
+    for name in args.images:
+        path = Path(name)
+        rgb = read_rgb(path)
+        r = det.detect(rgb)
+        canvas = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+        for b, sc, cname, lab in zip(r.boxes_xyxy, r.scores, r.class_names, r.labels, strict=True):
+            colour = [(0, 200, 255), (255, 120, 0), (0, 255, 0), (255, 0, 255)][int(lab) % 4]
+            x1, y1, x2, y2 = (round(float(v)) for v in b)
+            cv2.rectangle(canvas, (x1, y1), (x2 - 1, y2 - 1), colour, 2)
+            cv2.putText(canvas, f"{cname} {sc:.2f}", (x1, max(12, y1 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
+        cv2.imwrite(str(out / (path.stem + ".png")), canvas)
+        records.append({"image": str(path), "boxes_xyxy": r.boxes_xyxy.tolist(), "scores": r.scores.tolist(),
+                        "labels": r.labels.tolist(), "class_names": r.class_names})
+        print(f"{path}: {len(r)} detections")
+    if args.json:
+        (out / "detections.json").write_text(json.dumps(records, indent=2) + "\n")
+    return 0
+
+
+def configure_export(parser: argparse.ArgumentParser) -> None:
+    p = parser.add_argument
+    p("--weights", required=True, help="our checkpoint (.safetensors/.json stem)")
+    p("--onnx", required=True, help="output .onnx file")
+    p("--img-size", type=int, help="square input size, px (default: the checkpoint's)")
+    p("--opset", type=int, default=18, help="ONNX opset (default 18)")
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from activescrew.detection.export import export_onnx
+
+    size = (args.img_size, args.img_size) if args.img_size else None
+    path = export_onnx(args.weights, args.onnx, input_size=size, opset=args.opset)
+    print(f"wrote {path}")
+    return 0

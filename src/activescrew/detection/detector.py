@@ -1,0 +1,202 @@
+"""``Detector``: letterbox -> YOLOX (PyTorch or ONNX Runtime) -> score filter + NMS -> original pixels."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from activescrew.detection.models import YOLOX, fused_for_inference
+from activescrew.detection.postprocess import ChannelOrder, boxes_to_original, letterbox, postprocess
+
+Precision = Literal["fp32", "bf16"]
+
+
+@dataclass(frozen=True)
+class DetectionResult:
+    """Detections in one image, original-image pixels (edge coordinates, CONVENTIONS.md)."""
+
+    boxes_xyxy: np.ndarray  # [K, 4] float32, x1 y1 x2 y2, px
+    scores: np.ndarray  # [K] float32, objectness * class score, sorted decreasing
+    labels: np.ndarray  # [K] int64 class indices
+    class_names: list[str]  # [K] name of each detection's class
+
+    def __len__(self) -> int:
+        return int(self.labels.shape[0])
+
+
+class OnnxModel:
+    """An exported YOLOX run with ONNX Runtime on the CPU; called like the eval-mode torch model."""
+
+    def __init__(self, path: str | os.PathLike[str], num_threads: int | None = None) -> None:
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        if num_threads is not None:
+            options.intra_op_num_threads = num_threads
+        self.path = Path(path)
+        self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+        self.input_name = self.session.get_inputs()[0].name
+
+    def __call__(self, images: torch.Tensor) -> torch.Tensor:
+        array = images.detach().to("cpu", torch.float32).contiguous().numpy()
+        return torch.from_numpy(self.session.run(None, {self.input_name: array})[0])
+
+
+class Detector:
+    """Screw/nut detector for H x W x 3 uint8 RGB images.
+
+    ``input_size`` is the network input (height, width) px; ``conf_threshold`` the minimum
+    objectness * class score (0.25, an operating point; use ~0.001 for mAP evaluation); ``nms_iou`` the NMS
+    IoU (0.45); ``channel_order`` the order the weights expect ("rgb" for our trainings, "bgr" for the
+    official COCO weights); ``precision="bf16"`` runs the torch model under CPU bf16 autocast, and
+    ``channels_last`` uses the NHWC memory format, ``fuse`` folds BatchNorm into the convs of a private
+    copy (the three only for torch models).
+    """
+
+    def __init__(
+        self,
+        model: nn.Module | OnnxModel,
+        class_names: Sequence[str],
+        input_size: Sequence[int] = (416, 416),
+        conf_threshold: float = 0.25,
+        nms_iou: float = 0.45,
+        device: str | torch.device = "cpu",
+        channel_order: ChannelOrder = "rgb",
+        precision: Precision = "fp32",
+        channels_last: bool = False,
+        class_agnostic: bool = False,
+        max_detections: int = 300,
+        fuse: bool = True,
+    ) -> None:
+        if len(input_size) != 2 or input_size[0] % 32 or input_size[1] % 32:
+            raise ValueError(f"input_size must be (height, width), multiples of 32, got {tuple(input_size)}")
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        if channel_order not in ("rgb", "bgr"):
+            raise ValueError(f"channel_order must be 'rgb' or 'bgr', got {channel_order!r}")
+        self.device = torch.device(device)
+        self.class_names = list(class_names)
+        self.input_size = (int(input_size[0]), int(input_size[1]))
+        self.conf_threshold = float(conf_threshold)
+        self.nms_iou = float(nms_iou)
+        self.channel_order: ChannelOrder = channel_order
+        self.precision: Precision = precision
+        self.channels_last = channels_last
+        self.class_agnostic = class_agnostic
+        self.max_detections = max_detections
+        if isinstance(model, nn.Module):
+            if fuse and isinstance(model, YOLOX):
+                model = fused_for_inference(model)
+            model = model.to(self.device).eval()
+            if channels_last:
+                model = model.to(memory_format=torch.channels_last)
+            num_classes = getattr(getattr(model, "head", None), "num_classes", None)
+            if num_classes is not None and num_classes != len(self.class_names):
+                raise ValueError(
+                    f"model predicts {num_classes} classes but {len(self.class_names)} names given"
+                )
+        self.model = model
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike[str], **overrides: Any) -> Detector:
+        """From our checkpoint (stem, ``.safetensors`` or ``.json``) or an ``.onnx`` from ``export_onnx``.
+
+        ``overrides`` go to the constructor (e.g. ``conf_threshold``, ``device``, ``precision``).
+        """
+        p = Path(path)
+        model: nn.Module | OnnxModel
+        if p.suffix == ".onnx":
+            from activescrew.detection.export import read_onnx_meta
+
+            if not p.is_file():
+                raise FileNotFoundError(f"ONNX model {p} not found")
+            meta = read_onnx_meta(p)
+            model = OnnxModel(p, num_threads=overrides.pop("num_threads", None))
+            if "class_names" not in meta:
+                raise ValueError(f"{p}: no activescrew metadata (class names); export it with export_onnx")
+        else:
+            from activescrew.detection.checkpoint import load_checkpoint
+
+            model, meta = load_checkpoint(p, device=overrides.get("device", "cpu"))
+        kwargs: dict[str, Any] = {
+            "input_size": tuple(meta.get("input_size") or (416, 416)),
+            "channel_order": meta.get("channel_order", "rgb"),
+        }
+        kwargs.update(overrides)
+        return cls(model, meta["class_names"], **kwargs)
+
+    @classmethod
+    def from_official_checkpoint(
+        cls,
+        path: str | os.PathLike[str],
+        class_names: Sequence[str],
+        name: str | None = None,
+        input_size: Sequence[int] | None = None,
+        **overrides: Any,
+    ) -> Detector:
+        """From an official Megvii ``.pth`` (e.g. the COCO ``yolox_s.pth`` with the 80 COCO names).
+
+        Uses BGR input as those weights expect, and the official test size (416 for nano/tiny, else 640)
+        unless ``input_size`` is given.
+        """
+        from activescrew.detection.checkpoint import load_official_checkpoint
+        from activescrew.detection.models import MODEL_SPECS
+
+        model, _ = load_official_checkpoint(path, len(class_names), name)
+        side = MODEL_SPECS[model.name].default_input
+        overrides.setdefault("channel_order", "bgr")
+        return cls(model, class_names, input_size=tuple(input_size or (side, side)), **overrides)
+
+    def _forward(self, batch: torch.Tensor) -> torch.Tensor:
+        if isinstance(self.model, OnnxModel):
+            return self.model(batch)
+        batch = batch.to(self.device)
+        if self.channels_last:
+            batch = batch.contiguous(memory_format=torch.channels_last)
+        autocast = (
+            torch.autocast(self.device.type, dtype=torch.bfloat16)
+            if self.precision == "bf16"
+            else nullcontext()
+        )
+        with torch.inference_mode(), autocast:
+            out = self.model(batch)
+        return out.float()
+
+    def detect_batch(self, images: Sequence[np.ndarray]) -> list[DetectionResult]:
+        """Detect in several H x W x 3 uint8 RGB images (sizes may differ); one forward pass."""
+        if len(images) == 0:
+            return []
+        prepared = [letterbox(img, self.input_size, self.channel_order) for img in images]
+        outputs = self._forward(torch.stack([t for t, _, _ in prepared]))
+        dets = postprocess(
+            outputs.cpu(),
+            conf_threshold=self.conf_threshold,
+            nms_iou=self.nms_iou,
+            class_agnostic=self.class_agnostic,
+            max_detections=self.max_detections,
+        )
+        results = []
+        for img, (_, scale, pad), det in zip(images, prepared, dets, strict=True):
+            boxes = boxes_to_original(det["boxes"], scale, pad, (img.shape[0], img.shape[1]))
+            labels = det["labels"].numpy().astype(np.int64)
+            results.append(
+                DetectionResult(
+                    boxes_xyxy=boxes.numpy().astype(np.float32).reshape(-1, 4),
+                    scores=det["scores"].numpy().astype(np.float32),
+                    labels=labels,
+                    class_names=[self.class_names[int(i)] for i in labels],
+                )
+            )
+        return results
+
+    def detect(self, rgb: np.ndarray) -> DetectionResult:
+        """Detect in one H x W x 3 uint8 RGB image; boxes in its pixels."""
+        return self.detect_batch([rgb])[0]

@@ -1,0 +1,167 @@
+"""Building blocks of the YOLOX networks.
+
+Attribute names (``conv``, ``bn``, ``dconv``, ``pconv``, ``conv1``..``conv3``, ``m``, ``layer1``/``layer2``)
+follow the official Megvii checkpoints so that their state dicts load with ``strict=True``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+Activation = Literal["silu", "relu", "lrelu"]
+
+# The official models set these on every BatchNorm after construction (yolox/exp/yolox_base.py).
+BN_EPS = 1e-3
+BN_MOMENTUM = 0.03
+
+
+def make_activation(name: Activation) -> nn.Module:
+    """The activation used after each conv + BN."""
+    if name == "silu":
+        return nn.SiLU(inplace=True)
+    if name == "relu":
+        return nn.ReLU(inplace=True)
+    if name == "lrelu":
+        return nn.LeakyReLU(0.1, inplace=True)
+    raise ValueError(f"unknown activation {name!r}; expected 'silu', 'relu' or 'lrelu'")
+
+
+class ConvBNAct(nn.Module):
+    """Conv2d (no bias, 'same' padding) -> BatchNorm2d -> activation."""
+
+    def __init__(
+        self, in_ch: int, out_ch: int, ksize: int, stride: int = 1, groups: int = 1, act: Activation = "silu"
+    ) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(in_ch, out_ch, ksize, stride, (ksize - 1) // 2, groups=groups, bias=False)
+        self.bn: nn.Module = nn.BatchNorm2d(out_ch, eps=BN_EPS, momentum=BN_MOMENTUM)
+        self.act = make_activation(act)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.bn(self.conv(x)))
+
+    def fuse_(self) -> None:
+        """Fold the (eval-mode) BatchNorm into the conv, in place; for inference copies only."""
+        if isinstance(self.bn, nn.BatchNorm2d):
+            self.conv = fuse_conv_bn_eval(self.conv, self.bn)
+            self.bn = nn.Identity()
+
+
+class DWConv(nn.Module):
+    """Depthwise ksize x ksize conv followed by a pointwise 1x1 conv (both with BN + activation)."""
+
+    def __init__(
+        self, in_ch: int, out_ch: int, ksize: int, stride: int = 1, act: Activation = "silu"
+    ) -> None:
+        super().__init__()
+        self.dconv = ConvBNAct(in_ch, in_ch, ksize, stride, groups=in_ch, act=act)
+        self.pconv = ConvBNAct(in_ch, out_ch, 1, 1, act=act)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.pconv(self.dconv(x))
+
+
+def make_conv(
+    in_ch: int, out_ch: int, ksize: int, stride: int, depthwise: bool, act: Activation
+) -> nn.Module:
+    """A plain conv block or its depthwise-separable version (YOLOX-Nano)."""
+    if depthwise:
+        return DWConv(in_ch, out_ch, ksize, stride, act=act)
+    return ConvBNAct(in_ch, out_ch, ksize, stride, act=act)
+
+
+class Bottleneck(nn.Module):
+    """1x1 reduce, 3x3 conv, optional residual add (only when shapes agree)."""
+
+    def __init__(
+        self,
+        in_ch: int,
+        out_ch: int,
+        shortcut: bool = True,
+        expansion: float = 0.5,
+        depthwise: bool = False,
+        act: Activation = "silu",
+    ) -> None:
+        super().__init__()
+        hidden = int(out_ch * expansion)
+        self.conv1 = ConvBNAct(in_ch, hidden, 1, 1, act=act)
+        self.conv2 = make_conv(hidden, out_ch, 3, 1, depthwise, act)
+        self.use_add = shortcut and in_ch == out_ch
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.conv2(self.conv1(x))
+        return y + x if self.use_add else y
+
+
+class ResLayer(nn.Module):
+    """Darknet-53 residual unit: 1x1 halve, 3x3 restore, add (leaky ReLU)."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.layer1 = ConvBNAct(channels, channels // 2, 1, 1, act="lrelu")
+        self.layer2 = ConvBNAct(channels // 2, channels, 3, 1, act="lrelu")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.layer2(self.layer1(x))
+
+
+class SPPBottleneck(nn.Module):
+    """Spatial pyramid pooling (max-pools of size 5, 9, 13 concatenated with the input)."""
+
+    def __init__(
+        self, in_ch: int, out_ch: int, kernel_sizes: tuple[int, ...] = (5, 9, 13), act: Activation = "silu"
+    ) -> None:
+        super().__init__()
+        hidden = in_ch // 2
+        self.conv1 = ConvBNAct(in_ch, hidden, 1, 1, act=act)
+        self.m = nn.ModuleList([nn.MaxPool2d(k, stride=1, padding=k // 2) for k in kernel_sizes])
+        self.conv2 = ConvBNAct(hidden * (len(kernel_sizes) + 1), out_ch, 1, 1, act=act)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.conv1(x)
+        return self.conv2(torch.cat([x, *(pool(x) for pool in self.m)], dim=1))
+
+
+class CSPLayer(nn.Module):
+    """Cross-stage partial block (YOLOv5's C3): two 1x1 branches, n bottlenecks on one, 1x1 merge."""
+
+    def __init__(
+        self,
+        in_ch: int,
+        out_ch: int,
+        n: int = 1,
+        shortcut: bool = True,
+        expansion: float = 0.5,
+        depthwise: bool = False,
+        act: Activation = "silu",
+    ) -> None:
+        super().__init__()
+        hidden = int(out_ch * expansion)
+        self.conv1 = ConvBNAct(in_ch, hidden, 1, 1, act=act)
+        self.conv2 = ConvBNAct(in_ch, hidden, 1, 1, act=act)
+        self.conv3 = ConvBNAct(2 * hidden, out_ch, 1, 1, act=act)
+        self.m = nn.Sequential(
+            *(Bottleneck(hidden, hidden, shortcut, 1.0, depthwise, act=act) for _ in range(n))
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv3(torch.cat((self.m(self.conv1(x)), self.conv2(x)), dim=1))
+
+
+class Focus(nn.Module):
+    """Space-to-depth (2x2 pixel blocks into channels) followed by a conv."""
+
+    def __init__(
+        self, in_ch: int, out_ch: int, ksize: int = 1, stride: int = 1, act: Activation = "silu"
+    ) -> None:
+        super().__init__()
+        self.conv = ConvBNAct(in_ch * 4, out_ch, ksize, stride, act=act)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # Channel order (top-left, bottom-left, top-right, bottom-right) is what the official weights expect.
+        x = torch.cat((x[..., ::2, ::2], x[..., 1::2, ::2], x[..., ::2, 1::2], x[..., 1::2, 1::2]), dim=1)
+        return self.conv(x)

@@ -1,0 +1,205 @@
+"""`activescrew map`: scan the whole pack, run the active loop per screw cluster, write map.json."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def configure_map(parser: argparse.ArgumentParser) -> None:
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("--sim", action="store_true", help="map a simulated pack in the MuJoCo cell")
+    where.add_argument("--robot", choices=["ur"], help="map on a real UR arm (needs --host and --camera)")
+    parser.add_argument("--host", help="UR controller address (no default: set it yourself)")
+    parser.add_argument("--camera", choices=["realsense"], help="camera on the real cell")
+    parser.add_argument("--hand-eye", help="hand-eye calibration JSON from `activescrew calibrate hand-eye`")
+    parser.add_argument(
+        "--limits", help="safety limits file (TOML or JSON); default: the conservative defaults"
+    )
+    parser.add_argument(
+        "--pack-box",
+        help="real cell: pack bounding box in the base frame, 'xmin,ymin,zmin,xmax,ymax,zmax' in m",
+    )
+    parser.add_argument(
+        "--base-positions",
+        choices=["one", "auto"],
+        default="one",
+        help="one base position (default) or plan mobile-base positions for large packs",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="simulated pack (0)")
+    parser.add_argument(
+        "--weights", help="detector checkpoint (.safetensors or .onnx); default: the shipped model"
+    )
+    parser.add_argument(
+        "--truth-detector",
+        action="store_true",
+        help="simulation only: use a detector double that returns the simulator's true boxes",
+    )
+    parser.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold (0.25)")
+    parser.add_argument("--no-revisit", action="store_true", help="do not revisit screws seen only obliquely")
+    parser.add_argument("--json", dest="json_out", help="write map.json here")
+    parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder")
+
+
+def _outputs(
+    args: argparse.Namespace,
+    payload: dict[str, Any],
+    result: Any,
+    patches: Any,
+    title: str,
+    truth_positions: Any = None,
+) -> None:
+    from activescrew.mapping.picture import draw_map
+
+    if args.json_out:
+        Path(args.json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json_out).write_text(json.dumps(payload, indent=1))
+        print(f"JSON: {args.json_out}")
+    if args.report:
+        folder = Path(args.report)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "map.json").write_text(json.dumps(payload, indent=1))
+        (folder / "plan.json").write_text(json.dumps(result.plan.to_json(), indent=1))
+        png = draw_map(folder / "map.png", result, patches, title, truth_positions)
+        print(f"report: {folder / 'map.json'}, {png}")
+
+
+def _summary(result: Any, truth: dict[str, Any] | None, label: str) -> None:
+    cycle = result.cycle()
+    print(f"detector: {label}")
+    print(f"plan: {result.plan.message}")
+    for line in result.skipped_viewpoints:
+        print(f"  skipped {line}")
+    rows = [
+        ("screws mapped", len(result.screws)),
+        ("views (scan)", f"{cycle['views']} ({cycle['scan_views']})"),
+        ("active loops (converged)", f"{cycle['active_loops']} ({cycle['converged_loops']})"),
+        ("flagged for revisit / still unaligned", f"{cycle['flagged_for_revisit']} / {cycle['unresolved']}"),
+        ("cycle time total / per screw (s)", f"{cycle['total_s']} / {cycle['per_screw_s']}"),
+        ("arm motion scan / align / revisit (s)", " / ".join(str(v) for v in cycle["motion_s"].values())),
+        ("perception (s)", ", ".join(f"{k} {v}" for k, v in cycle["perception_s"].items())),
+        ("unscrewing path (m)", cycle["tool_path_m"]),
+    ]
+    if truth is not None:
+        rows += [
+            ("recall / precision (same class within 5 mm)", f"{truth['recall']} / {truth['precision']}"),
+            ("median position error (mm)", truth["median_position_error_mm"]),
+            ("median axis error (deg)", truth["median_axis_error_deg"]),
+        ]
+    width = max(len(k) for k, _ in rows)
+    print(f"| {'':<{width}} | value |")
+    print(f"|{'-' * (width + 2)}|-------|")
+    for k, v in rows:
+        print(f"| {k:<{width}} | {v} |")
+
+
+def run_map(args: argparse.Namespace) -> int:
+    from activescrew.mapping.scan import MapConfig
+
+    config = MapConfig(revisit=not args.no_revisit)
+    if args.sim:
+        return _run_sim(args, config)
+    return _run_real(args, config)
+
+
+def _run_sim(args: argparse.Namespace, config: Any) -> int:
+    import numpy as np
+
+    from activescrew.mapping.plan import patches_from_pack
+    from activescrew.mapping.simulation import map_simulated_pack
+    from activescrew.sim import SimCell
+
+    if args.base_positions != "one":
+        raise SystemExit(
+            "--base-positions auto: the simulated cell has one fixed base (its packs fit the reach)"
+        )
+    with SimCell(args.seed) as cell:
+        if args.truth_detector:
+            from activescrew.active.truth import SimTruthDetector
+
+            detector: Any = SimTruthDetector(cell)
+            label = "detector double reading the simulator's truth (not a network)"
+        else:
+            from activescrew.active.commands import load_detector
+
+            detector, label = load_detector(args.weights, args.conf)
+        result, truth = map_simulated_pack(cell, detector, config, progress=print)
+        patches = patches_from_pack(cell.pack)
+        truth_positions = np.array([s.position_base_m for s in cell.screws])
+    payload = result.to_json()
+    payload["detector"] = label
+    payload["truth"] = truth
+    payload["cycle_time_s"] = round(result.cycle_time_s, 3)
+    _summary(result, truth, label)
+    _outputs(args, payload, result, patches, f"screw map, simulated pack {args.seed}", truth_positions)
+    return 0 if result.screws else 1
+
+
+def _parse_box(text: str | None) -> tuple[list[float], list[float]]:
+    if not text:
+        raise SystemExit(
+            "--pack-box xmin,ymin,zmin,xmax,ymax,zmax (m, base frame) is required on the real cell"
+        )
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise SystemExit(f"--pack-box: expected 6 numbers separated by commas, got {text!r}") from None
+    if len(values) != 6:
+        raise SystemExit(f"--pack-box: expected 6 numbers (m), got {len(values)} in {text!r}")
+    return values[:3], values[3:]
+
+
+def _ask_operator(index: int, T_ref_base: Any) -> bool:
+    """Mobile base: the operator moves the cart; the map assumes it stands where the plan says."""
+    x, y, z = (round(float(v), 3) for v in T_ref_base[:3, 3])
+    print(f"base position {index}: move the robot base to ({x}, {y}, {z}) m in the frame of base position 0")
+    return input("type 'yes' when it stands there (anything else skips its views): ").strip().lower() == "yes"
+
+
+def _run_real(args: argparse.Namespace, config: Any) -> int:
+    if not args.host or not args.camera:
+        raise SystemExit(
+            "--robot ur needs --host ADDRESS and --camera realsense (there is no default robot address)"
+        )
+    if args.truth_detector:
+        raise SystemExit("--truth-detector exists only in simulation")
+    if not args.hand_eye:
+        raise SystemExit(
+            "--hand-eye FILE is required on the real cell (run `activescrew calibrate hand-eye` first)"
+        )
+    lo, hi = _parse_box(args.pack_box)
+    from activescrew.active.commands import load_detector
+    from activescrew.hardware.realsense import RealSenseCamera, RealSenseConfig
+    from activescrew.hardware.safety import SafetyLimits
+    from activescrew.hardware.ur import URArm, URConfig
+    from activescrew.mapping.plan import ik_reachability, patches_from_box, plan_scan
+    from activescrew.mapping.scan import PackMapper
+
+    limits = SafetyLimits.from_file(args.limits) if args.limits else SafetyLimits()
+    print(limits.describe())
+    detector, label = load_detector(args.weights, args.conf)
+    arm = URArm(URConfig(host=args.host, hand_eye_file=Path(args.hand_eye), limits=limits))
+    camera = RealSenseCamera(RealSenseConfig())
+    patches = patches_from_box(lo, hi)
+    with arm, camera:
+        plan = plan_scan(
+            patches,
+            camera.intrinsics,
+            ik_reachability(arm.T_tcp_camera, limits),
+            config.scan,
+            base_positions="auto" if args.base_positions == "auto" else None,
+            start_position_m=arm.camera_pose()[:3, 3],
+        )
+        print(plan.message)
+        if plan.uncovered:
+            print("warning: the map will miss screws on the unseen tiles")
+        result = PackMapper(
+            detector, camera, arm, plan, config, limits, change_base=_ask_operator, progress=print
+        ).run()
+    payload = result.to_json()
+    payload["detector"] = label
+    _summary(result, None, label)
+    _outputs(args, payload, result, patches, "screw map, real cell")
+    return 0 if result.screws else 1

@@ -1,0 +1,362 @@
+"""Fusing the screw detections of many views into one list of unique screws (base frame).
+
+Each detection becomes an :class:`Observation` with its camera pose. Observations are associated
+greedily, best first, by 3-D distance (a tighter radius across classes, never two from one view),
+positions are merged with inverse-variance weights (depth noise grows with z^2, oblique views are
+penalised), the class is voted, and the axis comes from the best-aligned plane fit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from activescrew.geometry.camera import Intrinsics
+from activescrew.geometry.transforms import angle_between, invert, transform_points
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """How detections are associated and weighted."""
+
+    associate_radius_m: float = 0.010  # same-class detections closer than this are one screw, m
+    associate_radius_other_class_m: float = 0.006  # ...and detections of different classes, m
+    depth_noise_per_m: float = 0.08 / (430.0 * 0.05)  # D435 sigma_z = k z^2, k = subpixel / (f b), 1/m
+    sigma_floor_m: float = 0.0003  # position sigma that no single view beats (calibration, pixels), m
+    oblique_gain: float = 3.0  # sigma grows by (1 + gain * tan(view angle)): aligned views weigh more
+    truncated_factor: float = 10.0  # sigma multiplier for boxes cut by the image border
+    size_power: float = 4.0  # weight x (box size / the screw's largest box)^power: hiding shrinks boxes
+    max_view_angle_deg: float = 52.0  # detections seen more obliquely are not fused (box centre off), deg
+    aligned_angle_deg: float = 3.0  # a view this close to the screw's axis counts as aligned, deg
+    min_confidence: float = 0.35  # fused screws below this confidence are dropped
+    drop_unreliable_single_view: bool = True  # drop screws seen in one view only, with an unreliable box
+    miss_margin: float = 0.05  # a view "should have seen" a screw this far (image fraction) inside, -
+    miss_max_angle_deg: float = 50.0  # ...from at most this angle off its axis, deg
+    miss_occlusion_m: float = 0.010  # ...and measured depth no nearer than this in front of it, m
+    miss_radius_m: float = 0.025  # ...and the view has no detection at all this close to it, m
+
+    def __post_init__(self) -> None:
+        if self.associate_radius_m <= 0 or self.associate_radius_other_class_m <= 0:
+            raise ValueError("FusionConfig: association radii must be positive")
+        if not 0.0 <= self.min_confidence < 1.0:
+            raise ValueError(f"FusionConfig.min_confidence must be in [0, 1), got {self.min_confidence}")
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One detection of one screw in one view, localised in the base frame."""
+
+    position_base_m: FloatArray  # [3] top centre, base frame, m
+    axis_base: FloatArray  # [3] unit axis out of the surface (local plane normal), base frame
+    class_name: str
+    score: float  # detector score, 0..1
+    view_id: int  # which capture it came from
+    T_base_camera: FloatArray  # camera pose of that capture
+    plane_inliers: int = 0  # inliers of the local background plane
+    truncated: bool = False  # the box touches the image border
+    source: str = "scan"  # "scan", "align" (active-loop views) or "revisit"
+    box_xyxy: FloatArray | None = None  # [4] the detection's box, px (edge coordinates)
+    intrinsics: Intrinsics | None = None  # of the view, to project other estimates into the box
+
+    @property
+    def view_angle_deg(self) -> float:
+        """Angle between the optical axis and -axis (0 = aligned, CONVENTIONS.md), deg."""
+        return math.degrees(angle_between(self.T_base_camera[:3, 2], -np.asarray(self.axis_base)))
+
+    @property
+    def depth_m(self) -> float:
+        """Camera z of the screw, m."""
+        return float(transform_points(invert(self.T_base_camera), self.position_base_m)[2])
+
+
+@dataclass(frozen=True)
+class ViewRecord:
+    """What one capture could have seen: for negative evidence (a screw in view but not detected)."""
+
+    view_id: int
+    T_base_camera: FloatArray
+    intrinsics: Intrinsics
+    depth_m: NDArray[np.floating]  # [H, W] depth, m (0 = none); may be subsampled by ``depth_stride``
+    depth_stride: int = 1  # pixel (u, v) of the intrinsics is depth_m[v // stride, u // stride]
+
+
+@dataclass
+class FusedScrew:
+    """One unique screw of the map."""
+
+    position_base_m: FloatArray  # [3] inverse-variance weighted top centre, base frame, m
+    axis_base: FloatArray  # [3] from the best-aligned observation
+    class_name: str  # voted
+    confidence: float  # vote share x noisy-OR of scores x (views + 1) / (views + 1 + misses), 0..1
+    views: int  # distinct views that detected it
+    sigma_m: float  # 1-sigma of the fused position, m
+    best_view_angle_deg: float  # smallest view angle among its observations, deg
+    aligned: bool  # seen at least once within aligned_angle_deg, its box not truncated
+    misses: int = 0  # views that should have seen it but did not detect it
+    observations: list[Observation] = field(default_factory=list)
+
+    @property
+    def needs_revisit(self) -> bool:
+        """Seen only obliquely: localise it again from an aligned view."""
+        return not self.aligned
+
+
+def observation_sigma_m(obs: Observation, config: FusionConfig) -> float:
+    """Position uncertainty (1 sigma, m) of one observation."""
+    z = max(obs.depth_m, 0.05)
+    base = math.hypot(config.depth_noise_per_m * z * z, config.sigma_floor_m)
+    angle = math.radians(min(obs.view_angle_deg, 80.0))
+    sigma = base * (1.0 + config.oblique_gain * math.tan(angle))
+    return sigma * (config.truncated_factor if obs.truncated else 1.0)
+
+
+class _Track:
+    def __init__(self, obs: Observation, weight: float) -> None:
+        self.obs = [obs]
+        self.weights = [weight]
+        self.views = {obs.view_id}
+        self._sum = weight * np.asarray(obs.position_base_m, dtype=float)
+        self._wsum = weight
+
+    @property
+    def position(self) -> FloatArray:
+        return self._sum / self._wsum
+
+    def leading_class(self) -> str:
+        votes: dict[str, float] = {}
+        for o, w in zip(self.obs, self.weights, strict=True):
+            votes[o.class_name] = votes.get(o.class_name, 0.0) + w * max(o.score, 1e-6)
+        return max(votes, key=lambda k: votes[k])
+
+    def add(self, obs: Observation, weight: float) -> None:
+        self.obs.append(obs)
+        self.weights.append(weight)
+        self.views.add(obs.view_id)
+        self._sum = self._sum + weight * np.asarray(obs.position_base_m, dtype=float)
+        self._wsum += weight
+
+
+def associate(observations: list[Observation], config: FusionConfig | None = None) -> list[list[int]]:
+    """Groups of observation indices that are the same screw (best observations seed the groups)."""
+    cfg = config or FusionConfig()
+    sigmas = [observation_sigma_m(o, cfg) for o in observations]
+    order = sorted(range(len(observations)), key=lambda i: sigmas[i])
+    tracks: list[_Track] = []
+    members: list[list[int]] = []
+    for i in order:
+        obs = observations[i]
+        weight = 1.0 / sigmas[i] ** 2
+        best, best_d = -1, math.inf
+        for t, track in enumerate(tracks):
+            if obs.view_id in track.views:
+                continue  # one view never sees the same screw twice
+            d = float(np.linalg.norm(track.position - obs.position_base_m))
+            radius = (
+                cfg.associate_radius_m
+                if track.leading_class() == obs.class_name
+                else (cfg.associate_radius_other_class_m)
+            )
+            if d < radius and d < best_d:
+                best, best_d = t, d
+        if best < 0:
+            tracks.append(_Track(obs, weight))
+            members.append([i])
+        else:
+            tracks[best].add(obs, weight)
+            members[best].append(i)
+    return _merge_oblique(observations, members, cfg)
+
+
+def _in_box(point_base: FloatArray, obs: Observation, pad_px: float = 2.0) -> bool:
+    if obs.box_xyxy is None or obs.intrinsics is None:
+        return False
+    p = transform_points(invert(obs.T_base_camera), point_base)
+    if p[2] <= 0:
+        return False
+    k = obs.intrinsics
+    x, y = k.fx * p[0] / p[2] + k.cx + 0.5, k.fy * p[1] / p[2] + k.cy + 0.5  # to box edge coordinates
+    x1, y1, x2, y2 = obs.box_xyxy
+    return bool(x1 - pad_px <= x <= x2 + pad_px and y1 - pad_px <= y <= y2 + pad_px)
+
+
+def _merge_oblique(
+    observations: list[Observation], members: list[list[int]], cfg: FusionConfig
+) -> list[list[int]]:
+    """Fold weak groups (one view, or only oblique views) into a stronger group inside all their boxes.
+
+    An oblique box centre can miss the top centre by a centimetre (washer and flanks fill the box)
+    and a fit on the wrong background plane misses it along the ray, more than the association
+    radius; the box itself still contains the screw. Groups of only truncated boxes near a full
+    group are dropped: their centres are not the screw's.
+    """
+
+    def strength(group: list[int]) -> tuple[bool, int, float]:
+        angle = min(
+            (observations[i].view_angle_deg for i in group if not observations[i].truncated), default=90.0
+        )
+        return (
+            angle <= cfg.aligned_angle_deg,
+            len({observations[i].view_id for i in group}),
+            -min(observation_sigma_m(observations[i], cfg) for i in group),
+        )
+
+    def centre(group: list[int]) -> FloatArray:
+        w = np.array([1.0 / observation_sigma_m(observations[i], cfg) ** 2 for i in group])
+        return (w[:, None] * np.array([observations[i].position_base_m for i in group])).sum(0) / w.sum()
+
+    groups = [list(g) for g in members]
+    alive = [True] * len(groups)
+    strengths = [strength(g) for g in groups]
+    centres = [centre(g) for g in groups]
+    view_sets = [{observations[i].view_id for i in g} for g in groups]
+    by_strength = sorted(range(len(groups)), key=lambda i: strengths[i])
+    for gi in by_strength:
+        st = strengths[gi]
+        if st[0] and st[1] > 1:
+            continue
+        obs = [observations[i] for i in groups[gi]]
+        for hi in reversed(by_strength):
+            if hi == gi or not alive[hi] or strengths[hi] <= st or view_sets[gi] & view_sets[hi]:
+                continue
+            if np.linalg.norm(centres[hi] - centres[gi]) > 0.03:
+                continue
+            if all(o.truncated for o in obs) or all(_in_box(centres[hi], o) for o in obs):
+                groups[hi] = groups[hi] + groups[gi]
+                view_sets[hi] |= view_sets[gi]
+                alive[gi] = False
+                break
+    return [g for g, keep in zip(groups, alive, strict=True) if keep]
+
+
+def _misses(
+    position: FloatArray,
+    axis: FloatArray,
+    seen_views: set[int],
+    views: list[ViewRecord],
+    cfg: FusionConfig,
+    detected_near: dict[int, FloatArray],
+) -> int:
+    count = 0
+    for view in views:
+        if view.view_id in seen_views:
+            continue
+        near = detected_near.get(view.view_id)
+        if (
+            near is not None
+            and len(near)
+            and float(np.min(np.linalg.norm(near - position, axis=1))) < (cfg.miss_radius_m)
+        ):
+            continue  # that view detected something here; association, not detection, split them
+        k = view.intrinsics
+        p = transform_points(invert(view.T_base_camera), position)
+        if not 0.15 < p[2] < 1.5:
+            continue
+        if math.degrees(angle_between(view.T_base_camera[:3, 2], -axis)) > cfg.miss_max_angle_deg:
+            continue
+        u, v = k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy
+        mu, mv = cfg.miss_margin * k.width, cfg.miss_margin * k.height
+        if not (mu <= u <= k.width - 1 - mu and mv <= v <= k.height - 1 - mv):
+            continue
+        s = view.depth_stride
+        r, c = int(round(v)) // s, int(round(u)) // s
+        patch = np.asarray(view.depth_m[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2], dtype=float)
+        valid = patch[patch > 0]
+        if valid.size and float(np.median(valid)) < p[2] - cfg.miss_occlusion_m:
+            continue  # something is in front of it
+        count += 1
+    return count
+
+
+def metric_box_size_m(obs: Observation) -> float | None:
+    """Geometric mean of the box sides at the screw's depth, m (None without box or intrinsics)."""
+    if obs.box_xyxy is None or obs.intrinsics is None:
+        return None
+    x1, y1, x2, y2 = obs.box_xyxy
+    return float(np.sqrt(max(x2 - x1, 0.0) * max(y2 - y1, 0.0)) * obs.depth_m / obs.intrinsics.fx)
+
+
+def _weights(obs: list[Observation], cfg: FusionConfig) -> FloatArray:
+    """Inverse variances, lowered for boxes smaller than the group's largest (partly hidden screws)."""
+    w = np.array([1.0 / observation_sigma_m(o, cfg) ** 2 for o in obs])
+    sizes = [metric_box_size_m(o) for o in obs]
+    known = [s for s in sizes if s is not None and s > 0]
+    if known:
+        biggest = max(known)
+        w = w * np.array([1.0 if s is None else (s / biggest) ** cfg.size_power for s in sizes])
+    return w
+
+
+def _consistent(obs: list[Observation], cfg: FusionConfig) -> list[Observation]:
+    """The largest-weight subset of observations within half the association radius of one of them."""
+    if len(obs) < 2:
+        return obs
+    pts = np.array([o.position_base_m for o in obs])
+    w = _weights(obs, cfg)
+    near = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2) <= cfg.associate_radius_m / 2
+    support = near.astype(float) @ w + 1e-9 * near.sum(1)
+    best = int(np.argmax(support))
+    return [o for o, keep in zip(obs, near[best], strict=True) if keep]
+
+
+def fuse(
+    observations: list[Observation],
+    config: FusionConfig | None = None,
+    views: list[ViewRecord] | None = None,
+) -> list[FusedScrew]:
+    """Unique screws from all observations; ``views`` adds negative evidence to the confidence."""
+    cfg = config or FusionConfig()
+    observations = [o for o in observations if o.view_angle_deg <= cfg.max_view_angle_deg]
+    out: list[FusedScrew] = []
+    per_view: dict[int, list[FloatArray]] = {}
+    for o in observations:
+        per_view.setdefault(o.view_id, []).append(np.asarray(o.position_base_m, dtype=float))
+    detected_near = {k: np.array(v) for k, v in per_view.items()}
+    for group in associate(observations, cfg):
+        support = [observations[i] for i in group]
+        obs = _consistent(support, cfg)  # position, class and axis from the consistent core
+        w = _weights(obs, cfg)
+        position = (w[:, None] * np.array([o.position_base_m for o in obs])).sum(0) / w.sum()
+        votes: dict[str, float] = {}
+        for o, wi in zip(obs, w, strict=True):
+            votes[o.class_name] = votes.get(o.class_name, 0.0) + wi * max(o.score, 1e-6)
+        cls = max(votes, key=lambda k: votes[k])
+        share = votes[cls] / sum(votes.values())
+        angles = [o.view_angle_deg for o in obs]
+        full_angles = [a for a, o in zip(angles, obs, strict=True) if not o.truncated] or [90.0]
+        # the axis of the best-aligned, untruncated fit (most plane inliers breaks ties)
+        best = min(
+            range(len(obs)), key=lambda i: (obs[i].truncated, round(angles[i], 1), -obs[i].plane_inliers)
+        )
+        axis = np.asarray(obs[best].axis_base, dtype=float)
+        axis = axis / np.linalg.norm(axis)
+        noisy_or = 1.0 - float(
+            np.prod([1.0 - min(max(o.score, 0.0), 1.0) for o in support if o.class_name == cls])
+        )
+        seen = {o.view_id for o in support}
+        misses = _misses(position, axis, seen, views, cfg, detected_near) if views else 0
+        # one pseudo-hit: a single miss (hidden behind a thin part) does not halve the confidence
+        confidence = share * noisy_or * (len(seen) + 1) / (len(seen) + 1 + misses)
+        if confidence < cfg.min_confidence:
+            continue
+        if cfg.drop_unreliable_single_view and len(seen) == 1 and all(o.truncated for o in support):
+            continue
+        out.append(
+            FusedScrew(
+                position_base_m=position,
+                axis_base=axis,
+                class_name=cls,
+                confidence=float(confidence),
+                views=len(seen),
+                sigma_m=float(1.0 / math.sqrt(w.sum())),
+                best_view_angle_deg=float(min(angles)),
+                aligned=bool(min(full_angles) <= cfg.aligned_angle_deg),
+                misses=misses,
+                observations=support,
+            )
+        )
+    return out

@@ -1,0 +1,74 @@
+"""A 3-D picture (PNG) of the pack's surfaces, the mapped screws with their axes and the unscrewing path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from activescrew.mapping.plan import SurfacePatch
+
+
+def draw_map(
+    path: str | Path,
+    result: Any,
+    patches: list[SurfacePatch] | None = None,
+    title: str = "screw map",
+    truth_positions_m: np.ndarray | None = None,
+) -> Path:
+    """Write the picture to ``path``: surfaces grey, screws by class, axes, path in visiting order (mm)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig = plt.figure(figsize=(9, 7))
+    ax = fig.add_subplot(projection="3d")
+    if patches:
+        polys = [1000 * p.corners()[[0, 1, 3, 2]] for p in patches]
+        ax.add_collection3d(
+            Poly3DCollection(polys, facecolor=(0.7, 0.7, 0.72, 0.35), edgecolor=(0.4, 0.4, 0.4, 0.6))
+        )
+    screws = result.screws
+    colours = {"hex_screw": "tab:blue", "hex_nut": "tab:orange"}
+    if screws:
+        p = 1000 * np.array([s.position_base_m for s in screws])
+        a = np.array([s.axis_base for s in screws])
+        for cls, colour in colours.items():
+            sel = [i for i, s in enumerate(screws) if s.class_name == cls]
+            if sel:
+                ax.scatter(p[sel, 0], p[sel, 1], p[sel, 2], s=18, c=colour, label=cls, depthshade=False)
+        ax.quiver(p[:, 0], p[:, 1], p[:, 2], a[:, 0], a[:, 1], a[:, 2], length=25, color="k", linewidth=0.6)
+        route = p[result.order]
+        ax.plot(
+            route[:, 0], route[:, 1], route[:, 2], color="tab:red", linewidth=1.0, label="unscrewing order"
+        )
+        ax.scatter(*route[0], s=60, marker="*", c="tab:red")
+    if truth_positions_m is not None and len(truth_positions_m):
+        t = 1000 * np.asarray(truth_positions_m)
+        ax.scatter(t[:, 0], t[:, 1], t[:, 2], s=30, facecolors="none", edgecolors="tab:green", label="truth")
+    views = [np.array(v["T_ref_camera"])[:3, 3] * 1000 for v in result.views if v["phase"] == "scan"]
+    if views:
+        v = np.array(views)
+        ax.scatter(v[:, 0], v[:, 1], v[:, 2], s=12, marker="^", c="tab:gray", label="scan views")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_zlabel("z (mm)")
+    ax.set_title(title)
+    if screws:
+        lo, hi = p.min(0) - 50, p.max(0) + 50
+        span = float((hi - lo).max())
+        mid = (lo + hi) / 2
+        ax.set_xlim(mid[0] - span / 2, mid[0] + span / 2)
+        ax.set_ylim(mid[1] - span / 2, mid[1] + span / 2)
+        ax.set_zlim(max(mid[2] - span / 2, -50), mid[2] + span / 2)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.view_init(elev=55, azim=-135)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

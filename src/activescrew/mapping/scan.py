@@ -1,0 +1,590 @@
+"""The whole-pack run: scan views, the active loop per new screw cluster, revisits, fusion, order.
+
+For each scan viewpoint the camera moves there and pre-detects; every box is localised from that
+(usually oblique) view. Screws not yet seen from an aligned view are grouped into clusters on one
+surface, and the active loop aligns the camera with one screw of each cluster: its post-detection
+localises the neighbours from the same aligned view. After the scan, screws seen only obliquely
+are revisited. Every detection is kept with its camera pose and fused at the end.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from activescrew.active.config import ActiveLoopConfig
+from activescrew.active.localize import TooFewPoints, box_centre_ray, box_depth_m, fit_screw
+from activescrew.active.loop import ActiveScrewDetector, ScrewDetector, as_detections
+from activescrew.active.records import Detections2D, LoopResult
+from activescrew.geometry.plane import PlaneFitError
+from activescrew.geometry.transforms import (
+    angle_between,
+    invert,
+    look_along,
+    rotate_vectors,
+    transform_points,
+)
+from activescrew.hardware.interfaces import Arm, ArmError, Camera, FrameError, MoveResult, RGBDFrame
+from activescrew.hardware.safety import SafetyLimits, UnsafeMotion, check_standoff
+from activescrew.mapping.fusion import FusedScrew, FusionConfig, Observation, ViewRecord, fuse
+from activescrew.mapping.order import cost_matrix, path_cost, plan_order
+from activescrew.mapping.plan import Reachable, ScanConfig, ScanPlan, ik_reachability
+from activescrew.perception.segment import SegmentationError
+from activescrew.sim import ur10e
+
+FloatArray = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+PHASES = ("scan", "align", "revisit")
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """The whole-pack run."""
+
+    scan: ScanConfig = field(default_factory=ScanConfig)  # scan viewpoints
+    fusion: FusionConfig = field(default_factory=FusionConfig)  # association and weighting
+    loop: ActiveLoopConfig = field(default_factory=ActiveLoopConfig)  # the active loop for each cluster
+    cluster_radius_m: float = 0.12  # unaligned screws this close to a cluster's first share its alignment, m
+    cluster_angle_deg: float = 10.0  # ...when their axes agree within this, deg
+    attempted_radius_m: float = 0.015  # a screw this close to an earlier alignment target is not retried, m
+    revisit: bool = True  # revisit screws seen only obliquely after the scan
+    max_alignments: int = 300  # active-loop runs at most (scan and revisits together)
+    border_px: float = 2.0  # boxes this close to the image border are truncated (weighted down), px
+    box_centre_height: float = 0.5  # the box centre images the axis at this fraction of the head, -
+    max_box_aspect: float = 1.6  # boxes longer than this / cos(view angle) are partly hidden, -
+    depth_check_m: float = 0.010  # estimates this far from the depth inside their box are unreliable, m
+    retreat_m: float = 0.2  # a refused move first rises this far (at most to the start height), m
+    depth_stride: int = 4  # keep every n-th depth pixel of each view for negative evidence
+    turn_cost_m_per_rad: float = 0.2  # unscrewing order: cost of an approach-direction change, m/rad
+
+    def __post_init__(self) -> None:
+        if self.cluster_radius_m < 0 or self.max_alignments < 0 or self.depth_stride < 1:
+            raise ValueError("MapConfig: cluster_radius_m, max_alignments must be >= 0 and depth_stride >= 1")
+
+
+def oblique_top_centre(fit: Any, box: Any, intrinsics: Any, centre_height: float) -> FloatArray:
+    """Top centre (camera frame, m), taking the box centre as the image of an axis point inside the head.
+
+    A head seen obliquely projects about symmetrically around its mid-height axis point, so the ray
+    through the box centre meets the axis there, not at the top face; the top is then
+    ``(1 - centre_height) * head height`` further along the plane normal. With 1.0 this is
+    ``fit_screw``'s own estimate; seen straight on both agree.
+    """
+    ray = box_centre_ray(box, intrinsics)
+    n = fit.plane.normal
+    along = float(n @ ray)
+    if abs(along) < 1e-6:
+        return np.asarray(fit.top_centre_m, dtype=float)
+    h = fit.head_height_m
+    mid = ray * (fit.plane.offset_m + centre_height * h) / along
+    return np.asarray(mid + n * (1.0 - centre_height) * h, dtype=float)
+
+
+def _roll(angle_deg: float) -> FloatArray:
+    a = np.radians(angle_deg)
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    return T
+
+
+class _MotionMeter(Arm):
+    """Wraps an arm: sums the reported motion time and the UR10e full-speed time of every move per phase."""
+
+    def __init__(self, arm: Arm) -> None:
+        self.inner = arm
+        self.phase = "scan"
+        self.motion_s = dict.fromkeys(PHASES, 0.0)
+        self.full_speed_s = dict.fromkeys(PHASES, 0.0)
+
+    def connect(self) -> None:
+        self.inner.connect()
+
+    def disconnect(self) -> None:
+        self.inner.disconnect()
+
+    def tcp_pose(self) -> NDArray[np.float64]:
+        return self.inner.tcp_pose()
+
+    def joint_positions(self) -> NDArray[np.float64]:
+        return self.inner.joint_positions()
+
+    def move_to(self, T_base_tcp: NDArray[np.float64]) -> MoveResult:
+        q0 = self.inner.joint_positions()
+        result = self.inner.move_to(T_base_tcp)
+        self.motion_s[self.phase] += result.duration_s
+        self.full_speed_s[self.phase] += ur10e.joint_move_duration(q0, self.inner.joint_positions())
+        return result
+
+    def stop(self) -> None:
+        self.inner.stop()
+
+    @property
+    def T_tcp_camera(self) -> NDArray[np.float64]:
+        return self.inner.T_tcp_camera
+
+
+class _TargetedLoop(ActiveScrewDetector):
+    """The active loop, told which screw (base frame) to align with first instead of the nearest one."""
+
+    def __init__(self, *args: Any, first_target_base_m: FloatArray | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.first_target_base_m = first_target_base_m
+
+    def _choose_target(
+        self,
+        frame: RGBDFrame,
+        T_base_camera: FloatArray,
+        detections: Detections2D,
+        previous_target: FloatArray | None,
+    ) -> int:
+        if previous_target is None:
+            previous_target = self.first_target_base_m
+        return super()._choose_target(frame, T_base_camera, detections, previous_target)
+
+
+@dataclass
+class MapResult:
+    """Everything the whole-pack run produced (positions in the reference frame = base position 0)."""
+
+    screws: list[FusedScrew]
+    order: list[int]  # visiting order: indices into screws
+    plan: ScanPlan
+    observations: list[Observation]
+    views: list[dict[str, Any]]  # one row per capture: id, phase, detections, pose
+    loops: list[dict[str, Any]]  # one row per active-loop run: phase, outcome, iterations, target
+    motion_s: dict[str, float]  # simulated or measured arm motion per phase, s
+    full_speed_motion_s: dict[str, float]  # the same joint moves at the UR10e's top joint speeds, s
+    perception_ms: dict[str, float]  # capture, detect, localise (fits), fusion, planning, ms in total
+    skipped_viewpoints: list[str]  # viewpoints not visited and why
+    flagged_for_revisit: int  # screws that were seen only obliquely after the scan
+    unresolved: list[int]  # map ids still without an aligned view
+    tool_path_m: float  # length of the unscrewing path, m
+    tool_path_cost: float  # its cost including approach changes, m-equivalent
+
+    @property
+    def cycle_time_s(self) -> float:
+        """Arm motion plus measured perception (capture, detector, fits, fusion, planning), s."""
+        return float(sum(self.motion_s.values()) + sum(self.perception_ms.values()) / 1000)
+
+    def cycle(self) -> dict[str, Any]:
+        n = max(len(self.screws), 1)
+        total = self.cycle_time_s
+        return {
+            "total_s": round(total, 3),
+            "per_screw_s": round(total / n, 3),
+            "motion_s": {k: round(v, 3) for k, v in self.motion_s.items()},
+            "motion_at_ur10e_top_speed_s": {k: round(v, 3) for k, v in self.full_speed_motion_s.items()},
+            "perception_s": {k: round(v / 1000, 3) for k, v in self.perception_ms.items()},
+            "views": len(self.views),
+            "scan_views": sum(v["phase"] == "scan" for v in self.views),
+            "active_loops": len(self.loops),
+            "converged_loops": sum(r["outcome"] == "converged" for r in self.loops),
+            "flagged_for_revisit": self.flagged_for_revisit,
+            "unresolved": len(self.unresolved),
+            "tool_path_m": round(self.tool_path_m, 4),
+        }
+
+    def to_json(self) -> dict[str, Any]:
+        """The map.json block: screws (in visiting order) and the cycle figures."""
+        rank = {screw_index: k for k, screw_index in enumerate(self.order)}
+        screws = []
+        for i, s in enumerate(self.screws):
+            screws.append(
+                {
+                    "id": i,
+                    "class": s.class_name,
+                    "position_base_m": [round(float(v), 6) for v in s.position_base_m],
+                    "axis_base": [round(float(v), 6) for v in s.axis_base],
+                    "confidence": round(float(s.confidence), 4),
+                    "views": int(s.views),
+                    "order": int(rank[i]),
+                }
+            )
+        return {"screws": screws, "cycle": self.cycle()}
+
+
+class PackMapper:
+    """Runs a ScanPlan with the active loop and fuses every detection into a screw map.
+
+    ``change_base(index, T_ref_base)`` is called before the viewpoints of base position ``index > 0``
+    and returns True once the robot stands there; without it those viewpoints are skipped.
+    """
+
+    def __init__(
+        self,
+        detector: ScrewDetector,
+        camera: Camera,
+        arm: Arm,
+        plan: ScanPlan,
+        config: MapConfig | None = None,
+        limits: SafetyLimits | None = None,
+        change_base: Callable[[int, FloatArray], bool] | None = None,
+        reachable: Reachable | None = None,
+        progress: Callable[[str], None] | None = None,
+    ) -> None:
+        self.detector = detector
+        self.camera = camera
+        self.meter = _MotionMeter(arm)
+        self.plan = plan
+        self.config = config or MapConfig()
+        self.limits = limits or SafetyLimits()
+        self.change_base = change_base
+        self.progress = progress or (lambda message: log.info("%s", message))
+        self.observations: list[Observation] = []
+        self.view_records: list[ViewRecord] = []
+        self.views: list[dict[str, Any]] = []
+        self.loops: list[dict[str, Any]] = []
+        self.attempted: list[FloatArray] = []
+        self.perception_ms = {"capture": 0.0, "detect": 0.0, "localise": 0.0, "fusion": 0.0, "planning": 0.0}
+        self.T_ref_base = np.eye(4)
+        self._base_index = 0
+        self.T_home = arm.camera_pose()
+        self.reachable = reachable or ik_reachability(arm.T_tcp_camera, self.limits)
+
+    # --- public ------------------------------------------------------------------------------
+    def run(self) -> MapResult:
+        cfg = self.config
+        skipped: list[str] = []
+        for index, vp in enumerate(self.plan.viewpoints):
+            if vp.base_index != self._base_index and not self._go_to_base(vp.base_index):
+                skipped.append(f"viewpoint {index} (base {vp.base_index}): base position not taken")
+                continue
+            self.meter.phase = "scan"
+            T_target = invert(self.T_ref_base) @ vp.T_ref_camera
+            if vp.kind == "tilted" or index > 0 and self.plan.viewpoints[index - 1].kind == "tilted":
+                # low side views: leave and reach them from the start pose, where the plan checked them
+                self._move_direct(self.T_home)
+            error = self._move_camera(T_target)
+            for roll in (90.0, -90.0, 180.0):
+                if not error:
+                    break
+                # another roll about the optical axis sees the same and may put the arm elsewhere
+                error = self._move_camera(T_target @ _roll(roll)) and error
+            if error:
+                skipped.append(f"viewpoint {index} ({vp.kind}, {', '.join(vp.tiles[:3])}): {error}")
+                self.progress(f"scan view {index + 1}/{len(self.plan.viewpoints)} skipped: {error}")
+                continue
+            view_id = self._capture_view("scan")
+            if view_id is None:
+                skipped.append(f"viewpoint {index}: no frame")
+                continue
+            self.progress(
+                f"scan view {index + 1}/{len(self.plan.viewpoints)}: "
+                f"{self.views[-1]['detections']} detections"
+            )
+            self._align_pending(view_id)
+        screws = self._fuse(negative_evidence=False)
+        flagged = [s for s in screws if s.needs_revisit]
+        if cfg.revisit:
+            self.meter.phase = "revisit"
+            for s in self._nearest_first(flagged):
+                if len(self.loops) >= cfg.max_alignments:
+                    break
+                if self._was_attempted(s.position_base_m):
+                    continue
+                self._align(s, "revisit")
+        screws = self._fuse()
+        t0 = time.perf_counter()
+        here = transform_points(self.T_ref_base, self.meter.tcp_pose()[:3, 3])
+        positions = np.array([s.position_base_m for s in screws]).reshape(-1, 3)
+        axes = np.array([s.axis_base for s in screws]).reshape(-1, 3)
+        order = plan_order(positions, axes, here, cfg.turn_cost_m_per_rad)
+        cost = cost_matrix(positions, axes, cfg.turn_cost_m_per_rad) if len(screws) else np.zeros((0, 0))
+        length = float(
+            sum(np.linalg.norm(positions[order[k + 1]] - positions[order[k]]) for k in range(len(order) - 1))
+        )
+        self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
+        return MapResult(
+            screws=screws,
+            order=order,
+            plan=self.plan,
+            observations=self.observations,
+            views=self.views,
+            loops=self.loops,
+            motion_s=dict(self.meter.motion_s),
+            full_speed_motion_s=dict(self.meter.full_speed_s),
+            perception_ms=dict(self.perception_ms),
+            skipped_viewpoints=skipped,
+            flagged_for_revisit=len(flagged),
+            unresolved=[i for i, s in enumerate(screws) if s.needs_revisit],
+            tool_path_m=length,
+            tool_path_cost=path_cost(order, cost) if len(screws) else 0.0,
+        )
+
+    # --- steps -------------------------------------------------------------------------------
+    def _go_to_base(self, index: int) -> bool:
+        if self.change_base is None or not self.change_base(index, self.plan.base_positions[index]):
+            return False
+        self._base_index = index
+        self.T_ref_base = np.asarray(self.plan.base_positions[index], dtype=float)
+        return True
+
+    def _move_direct(self, T_base_camera: FloatArray) -> str | None:
+        T_tcp = T_base_camera @ invert(self.meter.T_tcp_camera)
+        try:
+            for _ in range(self.config.loop.max_steps_per_move):
+                if not self.meter.move_to(T_tcp).clamped:
+                    return None
+        except (UnsafeMotion, ArmError) as exc:
+            return f"{type(exc).__name__}: {exc}"
+        return f"did not arrive within {self.config.loop.max_steps_per_move} capped steps"
+
+    def _move_camera(self, T_base_camera: FloatArray) -> str | None:
+        """Move in safety-capped steps until the camera arrives; the reason when it cannot.
+
+        When the straight move is refused, rise (at most to the start height), go back to the start
+        pose, then try again: the arm follows the IK branch it is on, and the plan was checked from
+        the start pose.
+        """
+        error = self._move_direct(T_base_camera)
+        if error is None:
+            return None
+        up = self.meter.camera_pose()
+        up[2, 3] = min(up[2, 3] + self.config.retreat_m, self.T_home[2, 3])
+        if up[2, 3] > self.meter.camera_pose()[2, 3]:
+            self._move_direct(up)  # straight up first, away from the pack; the next move says if it failed
+        home = self._move_direct(self.T_home)
+        if home is not None:
+            return f"{error}; back to the start pose: {home}"
+        detour = self._move_direct(T_base_camera)
+        return None if detour is None else f"{error}; from the start pose: {detour}"
+
+    def _read(self) -> RGBDFrame | None:
+        for _ in range(self.config.loop.frame_retries + 1):
+            try:
+                return self.camera.read()
+            except FrameError as exc:
+                log.warning("frame failed: %s", exc)
+        return None
+
+    def _new_view(self, phase: str, frame: RGBDFrame, T_base_camera: FloatArray, detections: int) -> int:
+        view_id = len(self.views)
+        T_ref = self.T_ref_base @ T_base_camera
+        s = self.config.depth_stride
+        self.view_records.append(
+            ViewRecord(view_id, T_ref, frame.intrinsics, frame.depth_m[::s, ::s].copy(), s)
+        )
+        self.views.append(
+            {
+                "id": view_id,
+                "phase": phase,
+                "detections": detections,
+                "T_ref_camera": np.round(T_ref, 6).tolist(),
+            }
+        )
+        return view_id
+
+    def _truncated(
+        self,
+        box: FloatArray,
+        frame: RGBDFrame,
+        T_base_camera: FloatArray,
+        axis_base: FloatArray,
+        top_camera_m: FloatArray,
+    ) -> bool:
+        """Unreliable box: cut by the image border, much longer than a hex head seen from this angle
+        (partly hidden), or its estimate far from the depth measured inside the box (wrong plane)."""
+        b = self.config.border_px
+        k = frame.intrinsics
+        if box[0] <= b or box[1] <= b or box[2] >= k.width - b or box[3] >= k.height - b:
+            return True
+        measured = box_depth_m(frame.depth_m, box, self.config.loop.min_depth_m)
+        if np.isfinite(measured) and abs(float(top_camera_m[2]) - measured) > self.config.depth_check_m:
+            return True
+        w, h = float(box[2] - box[0]), float(box[3] - box[1])
+        cos_view = abs(float(np.dot(T_base_camera[:3, 2], axis_base)))
+        return max(w, h) / max(min(w, h), 1.0) > self.config.max_box_aspect / max(cos_view, 0.3)
+
+    def _capture_view(self, phase: str) -> int | None:
+        """Capture, detect and localise every box of one view; returns its view id."""
+        cfg = self.config.loop
+        t0 = time.perf_counter()
+        frame = self._read()
+        if frame is None:
+            return None
+        T = np.asarray(
+            frame.T_base_camera if frame.T_base_camera is not None else self.meter.camera_pose(), float
+        )
+        t1 = time.perf_counter()
+        detections = as_detections(self.detector.detect(frame.rgb))
+        t2 = time.perf_counter()
+        view_id = self._new_view(phase, frame, T, len(detections))
+        for i, box in enumerate(detections.boxes_xyxy):
+            fit = None
+            for margin in (cfg.margin_px, *cfg.widen_margins_px):
+                try:
+                    fit = fit_screw(
+                        frame.rgb,
+                        frame.depth_m,
+                        box,
+                        frame.intrinsics,
+                        margin_px=margin,
+                        min_background_points=cfg.min_background_points,
+                        threshold_m=cfg.ransac_threshold_m,
+                        probability=cfg.ransac_probability,
+                        max_iterations=cfg.ransac_max_iterations,
+                        min_depth_m=cfg.min_depth_m,
+                        max_depth_m=cfg.max_depth_m,
+                        top_percentile=cfg.screw_top_percentile,
+                        seed=cfg.seed + 7919 * view_id + i,
+                    )
+                    break
+                except TooFewPoints:
+                    continue
+                except (SegmentationError, PlaneFitError) as exc:
+                    log.info("view %d: box %d not localised: %s", view_id, i, exc)
+                    break
+            if fit is None:
+                continue
+            top = oblique_top_centre(fit, box, frame.intrinsics, self.config.box_centre_height)
+            self.observations.append(
+                Observation(
+                    position_base_m=transform_points(self.T_ref_base @ T, top),
+                    axis_base=rotate_vectors(self.T_ref_base @ T, fit.plane.normal),
+                    class_name=detections.class_names[i],
+                    score=float(detections.scores[i]),
+                    view_id=view_id,
+                    T_base_camera=self.T_ref_base @ T,
+                    plane_inliers=int(fit.plane.inliers.sum()),
+                    truncated=self._truncated(
+                        np.asarray(box, float), frame, T, rotate_vectors(T, fit.plane.normal), top
+                    ),
+                    source=phase,
+                    box_xyxy=np.asarray(box, dtype=float),
+                    intrinsics=frame.intrinsics,
+                )
+            )
+        t3 = time.perf_counter()
+        self.perception_ms["capture"] += 1000 * (t1 - t0)
+        self.perception_ms["detect"] += 1000 * (t2 - t1)
+        self.perception_ms["localise"] += 1000 * (t3 - t2)
+        return view_id
+
+    def _fuse(self, negative_evidence: bool = True) -> list[FusedScrew]:
+        t0 = time.perf_counter()
+        if negative_evidence:
+            screws = fuse(self.observations, self.config.fusion, self.view_records)
+        else:
+            # while scanning, keep single unreliable sightings: they are what alignments and revisits are for
+            cfg = replace(self.config.fusion, drop_unreliable_single_view=False)
+            screws = fuse(self.observations, cfg)
+        self.perception_ms["fusion"] += 1000 * (time.perf_counter() - t0)
+        return screws
+
+    def _was_attempted(self, position: FloatArray) -> bool:
+        r = self.config.attempted_radius_m
+        return any(float(np.linalg.norm(position - p)) < r for p in self.attempted)
+
+    def _nearest_first(self, screws: list[FusedScrew]) -> list[FusedScrew]:
+        here = transform_points(self.T_ref_base, self.meter.camera_pose()[:3, 3])
+        out, left = [], list(screws)
+        while left:
+            k = int(np.argmin([np.linalg.norm(s.position_base_m - here) for s in left]))
+            out.append(left.pop(k))
+            here = out[-1].position_base_m
+        return out
+
+    def _align_pending(self, view_id: int) -> None:
+        """Align with one screw per cluster of this view's screws that no aligned view has seen yet."""
+        cfg = self.config
+        while len(self.loops) < cfg.max_alignments:
+            screws = self._fuse(negative_evidence=False)
+            pending = [
+                s
+                for s in screws
+                if s.needs_revisit
+                and any(o.view_id == view_id for o in s.observations)
+                and not self._was_attempted(s.position_base_m)
+            ]
+            if not pending:
+                return
+            first = self._nearest_first(pending)[0]
+            cluster = [
+                s
+                for s in pending
+                if np.linalg.norm(s.position_base_m - first.position_base_m) < cfg.cluster_radius_m
+                and np.degrees(angle_between(s.axis_base, first.axis_base)) < cfg.cluster_angle_deg
+            ]
+            centre = np.mean([s.position_base_m for s in cluster], axis=0)
+            target = min(cluster, key=lambda s: float(np.linalg.norm(s.position_base_m - centre)))
+            self.meter.phase = "align"
+            self._align(target, "align")
+            self.meter.phase = "scan"
+
+    def _align(self, screw: FusedScrew, phase: str) -> LoopResult | None:
+        """Pre-aligned move over the screw, then the active loop targeted at it; adds its post-detection."""
+        cfg = self.config
+        self.attempted.append(screw.position_base_m.copy())
+        T_base_ref = invert(self.T_ref_base)
+        position = transform_points(T_base_ref, screw.position_base_m)
+        axis = rotate_vectors(T_base_ref, screw.axis_base)
+        row: dict[str, Any] = {"phase": phase, "target_m": np.round(screw.position_base_m, 5).tolist()}
+        # keep the current roll if the arm can hold it, else the first roll that it can
+        hints = [
+            -self.meter.camera_pose()[:3, 1],
+            np.array([0.0, 0.0, 1.0]),
+            np.array([0.0, 0.0, -1.0]),
+            np.array([1.0, 0.0, 0.0]),
+            np.array([-1.0, 0.0, 0.0]),
+        ]
+        poses = [look_along(axis, position, cfg.loop.standoff_m, h) for h in hints]
+        T_pre = next((T for T in poses if self.reachable(T)), poses[0])
+        try:
+            check_standoff(T_pre, position, axis, self.limits)
+        except UnsafeMotion as exc:
+            row.update(outcome="unsafe_motion", message=str(exc), iterations=0)
+            self.loops.append(row)
+            return None
+        error = self._move_camera(T_pre)
+        if error:
+            row.update(outcome="unreachable", message=error, iterations=0)
+            self.loops.append(row)
+            return None
+        loop = _TargetedLoop(
+            self.detector, self.camera, self.meter, cfg.loop, self.limits, first_target_base_m=position
+        )
+        result = loop.run()
+        row.update(outcome=result.outcome, message=result.message, iterations=len(result.iterations))
+        self.loops.append(row)
+        for it in result.iterations:
+            self.perception_ms["capture"] += it.timings_ms.get("capture", 0.0)
+            self.perception_ms["detect"] += it.timings_ms.get("detect", 0.0)
+            self.perception_ms["localise"] += it.timings_ms.get("perception", 0.0) + it.timings_ms.get(
+                "post", 0.0
+            )
+        if result.post_frame is None or result.post_T_base_camera is None or result.post_detections is None:
+            return result
+        T = self.T_ref_base @ result.post_T_base_camera
+        view_id = self._new_view(
+            phase, result.post_frame, result.post_T_base_camera, len(result.post_detections)
+        )
+        for s in result.screws:
+            self.observations.append(
+                Observation(
+                    position_base_m=transform_points(self.T_ref_base, s.position_base_m),
+                    axis_base=rotate_vectors(self.T_ref_base, s.axis_base),
+                    class_name=s.class_name,
+                    score=s.score,
+                    view_id=view_id,
+                    T_base_camera=T,
+                    plane_inliers=s.plane_inliers,
+                    truncated=self._truncated(
+                        s.box_xyxy,
+                        result.post_frame,
+                        result.post_T_base_camera,
+                        s.axis_base,
+                        s.position_camera_m,
+                    ),
+                    source=phase,
+                    box_xyxy=np.asarray(s.box_xyxy, dtype=float),
+                    intrinsics=result.post_frame.intrinsics,
+                )
+            )
+        return result

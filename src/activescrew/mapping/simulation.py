@@ -1,0 +1,111 @@
+"""The whole-pack run in the simulated cell, and its score against the simulator's truth."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from activescrew.active.loop import ScrewDetector
+from activescrew.geometry.transforms import angle_between, invert
+from activescrew.mapping.fusion import FusedScrew
+from activescrew.mapping.plan import Reachable, ScanPlan, ik_reachability, patches_from_pack, plan_scan
+from activescrew.mapping.scan import MapConfig, MapResult, PackMapper
+
+# A map screw matches a truth screw of the same class within this distance (issue 7), m.
+MATCH_RADIUS_M = 0.005
+
+
+def sim_reachability(cell: Any) -> Reachable:
+    """IK and safety limits, plus: the IK branch nearest the arm's present joints does not touch the scene.
+
+    The simulated arm follows the branch it is on, so a pose only another branch could hold
+    would be refused on the way there.
+    """
+    from activescrew.sim import ur10e
+
+    basic = ik_reachability(cell.config.T_flange_camera, cell.config.limits)
+    T_camera_tcp = invert(cell.config.T_flange_camera)
+    q_hint = cell.arm.joint_positions()
+
+    def reachable(T_base_camera: Any) -> bool:
+        if not basic(T_base_camera):
+            return False
+        sols = ur10e.inverse(T_base_camera @ T_camera_tcp, q_hint)
+        return bool(sols) and not cell.collisions(sols[0])
+
+    return reachable
+
+
+def plan_for_cell(cell: Any, config: MapConfig | None = None) -> ScanPlan:
+    """A scan plan over the simulated pack's screw-bearing surfaces, from the arm's current pose."""
+    cfg = config or MapConfig()
+    return plan_scan(
+        patches_from_pack(cell.pack),
+        cell.intrinsics,
+        sim_reachability(cell),
+        cfg.scan,
+        start_position_m=cell.T_base_camera[:3, 3],
+    )
+
+
+def score_map(cell: Any, screws: list[FusedScrew], radius_m: float = MATCH_RADIUS_M) -> dict[str, Any]:
+    """Recall, precision, median position error (mm) and axis error (deg) against all truth screws.
+
+    Matching is one-to-one, closest pairs first, same class within ``radius_m``.
+    """
+    truth = cell.screws
+    pairs = []
+    for i, s in enumerate(screws):
+        for j, t in enumerate(truth):
+            if t.class_name == s.class_name:
+                d = float(np.linalg.norm(t.position_base_m - s.position_base_m))
+                if d <= radius_m:
+                    pairs.append((d, i, j))
+    pairs.sort()
+    used_s: set[int] = set()
+    used_t: set[int] = set()
+    pos, ax = [], []
+    for d, i, j in pairs:
+        if i in used_s or j in used_t:
+            continue
+        used_s.add(i)
+        used_t.add(j)
+        pos.append(1000 * d)
+        ax.append(float(np.degrees(angle_between(screws[i].axis_base, truth[j].axis_base))))
+    missed = [t for j, t in enumerate(truth) if j not in used_t]
+    return {
+        "recall": round(len(used_t) / len(truth), 4) if truth else None,
+        "precision": round(len(used_s) / len(screws), 4) if screws else None,
+        "median_position_error_mm": round(float(np.median(pos)), 4) if pos else None,
+        "median_axis_error_deg": round(float(np.median(ax)), 4) if ax else None,
+        "truth_screws": len(truth),
+        "map_screws": len(screws),
+        "matched": len(used_t),
+        "missed_surfaces": sorted({t.surface_name for t in missed}),
+    }
+
+
+def map_simulated_pack(
+    cell: Any, detector: ScrewDetector, config: MapConfig | None = None, progress: Any = None
+) -> tuple[MapResult, dict[str, Any]]:
+    """Plan, scan and fuse the cell's pack; returns the map and its ``truth`` block."""
+    cfg = config or MapConfig()
+    import time
+
+    t0 = time.perf_counter()
+    plan = plan_for_cell(cell, cfg)
+    planning_ms = 1000 * (time.perf_counter() - t0)
+    mapper = PackMapper(
+        detector,
+        cell.camera,
+        cell.arm,
+        plan,
+        cfg,
+        cell.config.limits,
+        reachable=sim_reachability(cell),
+        progress=progress,
+    )
+    mapper.perception_ms["planning"] += planning_ms
+    result = mapper.run()
+    return result, score_map(cell, result.screws)

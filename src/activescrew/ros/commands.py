@@ -1,0 +1,60 @@
+"""``activescrew ros``: start the ``activescrew`` ROS 2 node (needs the ``ros`` extra)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def configure_ros(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--weights",
+        default=None,
+        help="detector checkpoint (.safetensors/.json stem or .onnx); default: the model shipped with the package",
+    )
+    parser.add_argument(
+        "--params",
+        default=None,
+        metavar="FILE",
+        help="ROS 2 parameters YAML (activescrew: ros__parameters: {...}); see docs/ros.md for the names",
+    )
+    parser.add_argument(
+        "--conf-threshold", type=float, default=0.25, help="minimum detection score (default 0.25)"
+    )
+
+
+def run_ros(args: argparse.Namespace) -> int:
+    from activescrew.models import DEFAULT_WEIGHTS
+
+    weights = Path(args.weights) if args.weights else DEFAULT_WEIGHTS
+    if args.weights is None and not DEFAULT_WEIGHTS.exists():
+        print(f"error: no --weights given and the shipped model {DEFAULT_WEIGHTS} is missing", file=sys.stderr)
+        return 2
+    ros_args: list[str] = []
+    if args.params is not None:
+        params = Path(args.params)
+        if not params.is_file():
+            print(f"error: --params {params}: no such file", file=sys.stderr)
+            return 2
+        ros_args = ["--ros-args", "--params-file", str(params)]
+    from activescrew.ros.node import ros_environment_defaults
+
+    ros_environment_defaults()
+    try:
+        import rclpy  # noqa: F401
+    except ImportError as exc:
+        print(
+            f"error: rclpy is not importable ({exc}); install the ROS 2 wheels: pip install 'activescrew[ros]'",
+            file=sys.stderr,
+        )
+        return 2
+    from activescrew.detection.detector import Detector
+    from activescrew.ros.node import spin
+
+    try:
+        detector = Detector.from_checkpoint(weights, conf_threshold=args.conf_threshold)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: --weights {weights}: {exc}", file=sys.stderr)
+        return 2
+    return spin(detector, ros_args)

@@ -1,0 +1,248 @@
+"""Dataset readers (VOC/LabelImg, YOLO, COCO) on good and malformed files, splits and augmentation."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from activescrew.detection.data import (
+    AnnotationError,
+    AnnotationWarning,
+    Sample,
+    TrainDataset,
+    collate,
+    detect_format,
+    load_dataset,
+    samples_to_coco,
+    split_samples,
+)
+from activescrew.detection.data.dataset import EvalDataset
+from activescrew.detection.data.yolo import _parse_simple_yaml, read_data_yaml
+from activescrew.detection.engine.config import AugmentConfig
+
+
+def write_image(path: Path, w: int = 64, h: int = 48) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img = np.full((h, w, 3), 40, np.uint8)
+    img[10:20, 5:25] = 255
+    cv2.imwrite(str(path), img)
+
+
+def labelimg_xml(name: str, objects: list[tuple[str, int, int, int, int, int]], w: int = 64, h: int = 48) -> str:
+    objs = "".join(
+        f"<object><name>{c}</name><pose>Unspecified</pose><truncated>0</truncated><difficult>{d}</difficult>"
+        f"<bndbox><xmin>{x1}</xmin><ymin>{y1}</ymin><xmax>{x2}</xmax><ymax>{y2}</ymax></bndbox></object>"
+        for c, x1, y1, x2, y2, d in objects
+    )
+    return (
+        f"<annotation><folder>images</folder><filename>{name}</filename><path>/x/{name}</path>"
+        f"<source><database>Unknown</database></source><size><width>{w}</width><height>{h}</height>"
+        f"<depth>3</depth></size><segmented>0</segmented>{objs}</annotation>"
+    )
+
+
+def make_voc(root: Path, objects_per_image: dict[str, list]) -> None:
+    for name, objs in objects_per_image.items():
+        write_image(root / "JPEGImages" / name)
+        (root / "Annotations").mkdir(parents=True, exist_ok=True)
+        (root / "Annotations" / (Path(name).stem + ".xml")).write_text(labelimg_xml(name, objs))
+
+
+def test_voc_labelimg_one_based_inclusive(tmp_path: Path) -> None:
+    make_voc(
+        tmp_path,
+        {
+            "a.png": [("hex_screw", 6, 11, 25, 20, 0), ("hex_nut", 30, 5, 40, 15, 1)],
+            "b.png": [("hex_nut", 1, 1, 64, 48, 0)],
+        },
+    )
+    assert detect_format(tmp_path) == "voc"
+    ds = load_dataset(tmp_path, val_fraction=0.5)
+    samples = {s.image_path.name: s for s in ds.train + ds.val}
+    a = samples["a.png"]
+    # LabelImg's xmin=6..xmax=25 covers pixel columns 5..24 -> edges x1 = 5, x2 = 25
+    np.testing.assert_allclose(a.boxes, [[5, 10, 25, 20]])
+    assert a.labels.tolist() == [0]
+    np.testing.assert_allclose(a.ignore, [[29, 4, 40, 15]])  # difficult -> ignore region
+    np.testing.assert_allclose(samples["b.png"].boxes, [[0, 0, 64, 48]])  # full image, no clipping
+    assert ds.class_names == ["hex_screw", "hex_nut"]
+
+
+@pytest.mark.filterwarnings("ignore::activescrew.detection.data.common.AnnotationWarning")
+def test_voc_clip_drop_and_errors(tmp_path: Path) -> None:
+    make_voc(
+        tmp_path,
+        {
+            "a.png": [("hex_screw", -3, 5, 70, 20, 0), ("hex_screw", 10, 10, 9, 20, 0)],
+            "b.png": [("hex_nut", 2, 2, 10, 10, 0)],
+        },
+    )
+    with pytest.warns(AnnotationWarning) as rec:
+        ds = load_dataset(tmp_path, val_fraction=0.5)
+    msgs = [str(r.message) for r in rec]
+    assert any("a.xml" in m and "clipped" in m for m in msgs)
+    assert any("a.xml" in m and "zero area" in m for m in msgs)
+    a = next(s for s in ds.train + ds.val if s.image_path.name == "a.png")
+    np.testing.assert_allclose(a.boxes, [[0, 4, 64, 20]])
+
+    make_voc(tmp_path, {"c.png": [("phillips", 2, 2, 10, 10, 0)]})
+    with pytest.raises(AnnotationError, match=r"c\.xml.*unknown class 'phillips'"):
+        load_dataset(tmp_path)
+    with pytest.warns(AnnotationWarning, match="skipped"):
+        ds = load_dataset(tmp_path, skip_bad=True)
+    assert len(ds.train + ds.val) == 2
+
+    (tmp_path / "Annotations" / "c.xml").unlink()
+    (tmp_path / "JPEGImages" / "b.png").write_bytes(b"not a png")
+    with pytest.raises(AnnotationError, match=r"b\.png: unreadable image"):
+        load_dataset(tmp_path)
+    (tmp_path / "Annotations" / "d.xml").write_text("<annotation><filename>")
+    with pytest.raises(AnnotationError, match=r"d\.xml"):
+        load_dataset(tmp_path)
+
+
+def test_voc_rejects_xml_entities(tmp_path: Path) -> None:
+    make_voc(tmp_path, {"a.png": [], "b.png": []})
+    bomb = '<?xml version="1.0"?><!DOCTYPE x [<!ENTITY a "aaaa">]><annotation><filename>&a;</filename></annotation>'
+    (tmp_path / "Annotations" / "a.xml").write_text(bomb)
+    with pytest.raises(AnnotationError, match=r"a\.xml"):
+        load_dataset(tmp_path)
+
+
+def make_yolo(root: Path, splits: dict[str, dict[str, str]], yaml: str) -> None:
+    (root / "data.yaml").parent.mkdir(parents=True, exist_ok=True)
+    (root / "data.yaml").write_text(yaml)
+    for split, files in splits.items():
+        for name, label in files.items():
+            write_image(root / split / "images" / name, 100, 50)
+            (root / split / "labels").mkdir(parents=True, exist_ok=True)
+            if label is not None:
+                (root / split / "labels" / (Path(name).stem + ".txt")).write_text(label)
+
+
+ROBOFLOW_YAML = """train: ../train/images
+val: ../valid/images
+
+nc: 2
+names: ['HexScrew', 'PhillipsScrewHead']
+
+roboflow:
+  workspace: x
+  version: 2
+"""
+
+
+def test_yolo_roboflow_layout_and_grouped_split(tmp_path: Path) -> None:
+    files = {f"scene{k}_jpg.rf.{v}.jpg": "1 0.5 0.5 0.2 0.4\n0 0.1 0.1 0.1 0.1\n" for k in range(10) for v in "ab"}
+    make_yolo(tmp_path, {"train": files}, ROBOFLOW_YAML)
+    assert detect_format(tmp_path) == "yolo"
+    ds = load_dataset(tmp_path, seed=3)
+    assert ds.class_names == ["HexScrew", "PhillipsScrewHead"]
+    s = ds.train[0]
+    np.testing.assert_allclose(s.boxes, [[40, 15, 60, 35], [5, 2.5, 15, 7.5]], atol=1e-4)
+    assert s.labels.tolist() == [1, 0]
+    assert len(ds.val) == 2 and len(ds.train) == 18
+    assert {v.group for v in ds.val}.isdisjoint({t.group for t in ds.train})  # variants stay together
+    again = load_dataset(tmp_path, seed=3)
+    assert [v.image_path for v in again.val] == [v.image_path for v in ds.val]
+
+
+def test_yolo_bad_labels(tmp_path: Path) -> None:
+    make_yolo(
+        tmp_path,
+        {
+            "train": {"a.jpg": "5 0.5 0.5 0.2 0.2\n", "b.jpg": "0 0.95 0.5 0.2 0.2\n", "d.jpg": ""},
+            "valid": {"c.jpg": "0 0.5 0.5 0.1\n"},
+        },
+        ROBOFLOW_YAML,
+    )
+    with pytest.raises(AnnotationError, match=r"a\.txt:1: unknown class 5"):
+        load_dataset(tmp_path)
+    with pytest.warns(AnnotationWarning):
+        ds = load_dataset(tmp_path, skip_bad=True)
+    # c.jpg skipped -> no val images left -> the train pool (b, d) is split instead
+    by_name = {s.image_path.name: s for s in ds.train + ds.val}
+    assert sorted(by_name) == ["b.jpg", "d.jpg"] and len(ds.val) == 1
+    np.testing.assert_allclose(by_name["b.jpg"].boxes, [[85, 20, 100, 30]], atol=1e-4)  # clipped at x = 100
+    assert len(by_name["d.jpg"].boxes) == 0
+
+
+def test_yaml_fallback_parser_matches_formats(tmp_path: Path) -> None:
+    assert _parse_simple_yaml(ROBOFLOW_YAML, tmp_path)["names"] == ["HexScrew", "PhillipsScrewHead"]
+    block = "names:\n  0: hex_screw\n  1: hex_nut\n"
+    assert _parse_simple_yaml(block, tmp_path)["names"] == {0: "hex_screw", 1: "hex_nut"}
+    (tmp_path / "data.yaml").write_text("names:\n  - a\n  - b\nnc: 3\n")
+    with pytest.raises(AnnotationError, match="nc = 3"):
+        read_data_yaml(tmp_path / "data.yaml")
+
+
+def make_coco(root: Path) -> None:
+    for i in range(3):
+        write_image(root / "images" / f"{i}.png")
+    data = {
+        "images": [{"id": i + 1, "file_name": f"{i}.png", "width": 64, "height": 48} for i in range(3)],
+        "categories": [{"id": 1, "name": "hex_screw"}, {"id": 2, "name": "hex_nut"}],
+        "annotations": [
+            {"id": 1, "image_id": 1, "category_id": 2, "bbox": [5, 10, 20, 10], "iscrowd": 0, "area": 200},
+            {"id": 2, "image_id": 1, "category_id": 1, "bbox": [30, 10, 8, 8], "iscrowd": 1, "area": 64},
+            {"id": 3, "image_id": 2, "category_id": 1, "bbox": [60, 40, 10, 10], "iscrowd": 0, "area": 100},
+        ],
+    }
+    (root / "annotations.json").write_text(json.dumps(data))
+
+
+def test_coco_reader_and_round_trip(tmp_path: Path) -> None:
+    make_coco(tmp_path)
+    assert detect_format(tmp_path) == "coco"
+    with pytest.warns(AnnotationWarning, match=r"annotations\.json \(image 1\.png\).*clipped"):
+        ds = load_dataset(tmp_path, val_fraction=0.34)
+    samples = sorted(ds.train + ds.val, key=lambda s: s.image_path.name)
+    np.testing.assert_allclose(samples[0].boxes, [[5, 10, 25, 20]])
+    assert samples[0].labels.tolist() == [1]
+    np.testing.assert_allclose(samples[0].ignore, [[30, 10, 38, 18]])
+    np.testing.assert_allclose(samples[1].boxes, [[60, 40, 64, 48]])
+    coco = samples_to_coco(samples, ds.class_names)
+    crowd = [a for a in coco["annotations"] if a["iscrowd"]]
+    assert len(crowd) == 1 and crowd[0]["bbox"] == [30.0, 10.0, 8.0, 8.0]
+    assert coco["annotations"][0]["category_id"] == 2
+
+
+def test_split_is_seeded_nine_to_one() -> None:
+    samples = [Sample(Path(f"{i}.png"), 10, 10, np.zeros((0, 4), np.float32), np.zeros(0, np.int64)) for i in range(50)]
+    tr, va = split_samples(samples, 0.1, seed=1)
+    assert len(va) == 5 and len(tr) == 45
+    assert [s.image_path for s in split_samples(samples, 0.1, seed=1)[1]] == [s.image_path for s in va]
+    assert [s.image_path for s in split_samples(samples, 0.1, seed=2)[1]] != [s.image_path for s in va]
+
+
+def test_train_dataset_augmentation_keeps_boxes_valid(tmp_path: Path) -> None:
+    make_coco(tmp_path)
+    with pytest.warns(AnnotationWarning):
+        ds = load_dataset(tmp_path, val_fraction=0.34)
+    train = TrainDataset(ds.train + ds.val, 96, AugmentConfig(), seed=0)
+    for epoch, mosaic in ((0, True), (1, False)):
+        train.set_epoch(epoch, mosaic)
+        for i in range(len(train)):
+            img, boxes, labels, _ = train[i]
+            assert img.shape == (3, 96, 96) and img.dtype == np.float32
+            assert len(boxes) == len(labels)
+            assert (boxes >= 0).all() and (boxes <= 96).all()
+            assert ((boxes[:, 2:] - boxes[:, :2]) > 2).all()
+    train.set_epoch(0, True)
+    a, b = train[0], train[0]
+    np.testing.assert_array_equal(a[0], b[0])  # deterministic per (seed, epoch, index)
+    images, targets, _ = collate([train[0], train[1]])
+    assert tuple(images.shape) == (2, 3, 96, 96) and targets[0]["boxes"].shape[1] == 4
+    # without augmentation the letterboxed box is the original scaled by 96/64
+    plain = TrainDataset(ds.train + ds.val, 96, AugmentConfig(flip_prob=0, hsv_prob=0), seed=0)
+    plain.set_epoch(0, mosaic=False)
+    name = plain.samples[0].image_path.name
+    _, boxes, _, _ = plain[0]
+    expected = {"0.png": [[7.5, 15, 37.5, 30]], "1.png": [[90, 60, 96, 72]], "2.png": np.zeros((0, 4))}[name]
+    np.testing.assert_allclose(boxes.reshape(-1, 4), expected, atol=1e-4)
+    ev_img, ev_boxes, _, info = EvalDataset(ds.train + ds.val, 96)[0]
+    assert ev_img.shape == (3, 96, 96) and info["scale"] == pytest.approx(1.5)

@@ -1,0 +1,200 @@
+"""YOLOX model construction: sizes, parameter counts, output shapes, train-mode outputs, init."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from activescrew.detection.checkpoint import infer_model_name
+from activescrew.detection.models import MODEL_SPECS, build_model, canonical_name, fused_for_inference
+from activescrew.detection.types import HeadOutputs
+
+torch.set_num_threads(1)
+
+# Parameter counts the YOLOX paper/README publish for the 80-class COCO models, in millions.
+PUBLISHED_M = {
+    "yolox-nano": 0.91,
+    "yolox-tiny": 5.06,
+    "yolox-s": 9.0,
+    "yolox-m": 25.3,
+    "yolox-l": 54.2,
+    "yolox-x": 99.1,
+    "yolox-darknet53": 63.7,
+}
+
+
+def n_params(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def num_anchors(h: int, w: int) -> int:
+    return sum((h // s) * (w // s) for s in (8, 16, 32))
+
+
+@pytest.mark.parametrize("name", list(MODEL_SPECS))
+def test_parameter_count_matches_published_and_shapes_identify_the_size(name: str) -> None:
+    model = build_model(name, 80)
+    assert n_params(model) / 1e6 == pytest.approx(PUBLISHED_M[name], rel=0.01)
+    assert infer_model_name(model.state_dict()) == name
+
+
+def test_two_class_parameter_counts_from_the_issue() -> None:
+    assert n_params(build_model("yolox-nano", 2)) / 1e6 == pytest.approx(0.90, abs=0.005)
+    assert n_params(build_model("yolox-s", 2)) / 1e6 == pytest.approx(8.94, abs=0.005)
+
+
+@pytest.mark.parametrize("name", ["yolox-nano", "yolox-tiny", "yolox-s"])
+def test_eval_output_shape_and_decoding(name: str) -> None:
+    model = build_model(name, 2).eval()
+    x = torch.rand(2, 3, 96, 128) * 255
+    with torch.no_grad():
+        out = model(x)
+        ho = model.head_outputs(x)
+    assert out.shape == (2, num_anchors(96, 128), 7)
+    assert out.dtype == torch.float32
+    # Scores are probabilities, sizes positive.
+    assert bool(((out[..., 4:] > 0) & (out[..., 4:] < 1)).all())
+    assert bool((out[..., 2:4] > 0).all())
+    # Eval output is the sigmoid of the train-time logits and the same decoded boxes.
+    torch.testing.assert_close(out[..., :4], ho.boxes_cxcywh)
+    torch.testing.assert_close(out[..., 4], torch.sigmoid(ho.objectness_logits))
+    torch.testing.assert_close(out[..., 5:], torch.sigmoid(ho.class_logits))
+
+
+def test_train_mode_head_outputs_layout() -> None:
+    model = build_model("yolox-nano", 3).train()
+    x = torch.rand(2, 3, 64, 96) * 255
+    ho = model(x)
+    assert isinstance(ho, HeadOutputs)
+    a = num_anchors(64, 96)
+    assert ho.boxes_cxcywh.shape == (2, a, 4)
+    assert ho.objectness_logits.shape == (2, a)
+    assert ho.class_logits.shape == (2, a, 3)
+    assert ho.raw_regression.shape == (2, a, 4)
+    assert ho.grid_xy.shape == (a, 2)
+    assert ho.strides.shape == (a,)
+    # Level order 8, 16, 32; within a level row-major with x fastest.
+    n8 = (64 // 8) * (96 // 8)
+    assert ho.strides[:n8].eq(8).all() and ho.strides[-(2 * 3) :].eq(32).all()
+    assert ho.grid_xy[:3].tolist() == [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]
+    assert ho.grid_xy[96 // 8].tolist() == [0.0, 1.0]
+    s = ho.strides[:, None]
+    expected_xy = (ho.raw_regression[..., :2] + ho.grid_xy) * s
+    torch.testing.assert_close(ho.boxes_cxcywh[..., :2], expected_xy)
+    torch.testing.assert_close(ho.boxes_cxcywh[..., 2:], torch.exp(ho.raw_regression[..., 2:]) * s)
+    ho.boxes_cxcywh.sum().backward()  # differentiable
+    assert model.head.reg_preds[0].weight.grad is not None
+
+
+def test_decoding_is_float32_under_bf16_autocast() -> None:
+    model = build_model("yolox-nano", 2).train()
+    x = torch.rand(1, 3, 64, 64) * 255
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        ho = model(x)
+        model.eval()
+        out = model(x)
+    for t in (ho.boxes_cxcywh, ho.raw_regression, ho.objectness_logits, ho.class_logits, out):
+        assert t.dtype == torch.float32
+
+
+class _FakeLoss(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("calls", torch.zeros(()))
+        self.seen: list[object] = []
+
+    def forward(self, head_outputs: HeadOutputs, targets: list) -> dict[str, torch.Tensor]:
+        self.seen.append((head_outputs, targets))
+        return {"total_loss": head_outputs.objectness_logits.sum(), "num_fg": torch.tensor(0.0)}
+
+
+def test_loss_fn_is_replaceable_and_kept_out_of_the_state_dict() -> None:
+    model = build_model("yolox-nano", 2).train()
+    keys = set(model.state_dict())
+    loss = _FakeLoss()
+    model.loss_fn = loss
+    assert set(model.state_dict()) == keys
+    assert model.loss_fn is loss
+    targets = [
+        {"boxes": torch.tensor([[1.0, 2.0, 30.0, 40.0]]), "labels": torch.tensor([1])},
+        {"boxes": torch.zeros(0, 4), "labels": torch.zeros(0, dtype=torch.long)},
+    ]
+    out = model(torch.rand(2, 3, 64, 64) * 255, targets)
+    assert set(out) == {"total_loss", "num_fg"}
+    assert len(loss.seen) == 1 and loss.seen[0][1] is targets
+    with pytest.raises(ValueError, match="targets"):
+        model(torch.rand(2, 3, 64, 64), targets[:1])
+
+
+def test_bad_inputs_are_rejected() -> None:
+    model = build_model("yolox-nano", 2).eval()
+    with pytest.raises(ValueError, match="multiples of 32"):
+        model(torch.zeros(1, 3, 100, 96))
+    with pytest.raises(ValueError, match=r"\[B, 3, H, W\]"):
+        model(torch.zeros(1, 1, 96, 96))
+    with pytest.raises(ValueError, match="unknown model"):
+        build_model("yolox-xxl", 2)
+    with pytest.raises(ValueError, match="num_classes"):
+        build_model("yolox-nano", 0)
+
+
+def test_names_are_normalised() -> None:
+    assert canonical_name("YOLOX_S") == "yolox-s"
+    assert canonical_name("yolov3") == "yolox-darknet53"
+    assert build_model("yolox_tiny", 2).name == "yolox-tiny"
+
+
+def test_official_initialisation() -> None:
+    model = build_model("yolox-s", 2)
+    bns = [m for m in model.modules() if isinstance(m, nn.BatchNorm2d)]
+    assert bns and all(m.eps == 1e-3 and m.momentum == 0.03 for m in bns)
+    for conv in [*model.head.cls_preds, *model.head.obj_preds]:
+        torch.testing.assert_close(torch.sigmoid(conv.bias), torch.full_like(conv.bias, 0.01))
+    assert model.head.obj_preds[0].bias.item() == pytest.approx(-math.log(99.0))
+
+
+def test_fused_copy_matches_and_leaves_the_original_alone() -> None:
+    model = build_model("yolox-nano", 2).eval()
+    # Non-trivial BN statistics so that folding them matters.
+    for m in model.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    keys = set(model.state_dict())
+    fused = fused_for_inference(model)
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in fused.modules())
+    assert set(model.state_dict()) == keys
+    x = torch.rand(1, 3, 96, 96) * 255
+    with torch.no_grad():
+        torch.testing.assert_close(fused(x), model(x), rtol=1e-4, atol=1e-3)
+
+
+def test_default_loss_is_the_yolox_loss_and_trains() -> None:
+    pytest.importorskip("activescrew.detection.losses")
+    model = build_model("yolox-nano", 2).train()
+    assert model.loss_fn is None
+    targets = [{"boxes": torch.tensor([[8.0, 8.0, 40.0, 36.0]]), "labels": torch.tensor([1])}]
+    losses = model(torch.rand(1, 3, 64, 64) * 255, targets)
+    assert type(model.loss_fn).__name__ == "YOLOXLoss"
+    assert torch.isfinite(losses["total_loss"]) and losses["total_loss"].item() > 0
+    losses["total_loss"].backward()
+    assert model.head.cls_preds[0].weight.grad is not None
+
+
+def test_channels_last_gives_the_same_outputs() -> None:
+    torch.manual_seed(0)
+    model = build_model("yolox-nano", 2).eval()
+    x = torch.rand(2, 3, 64, 96) * 255
+    with torch.no_grad():
+        expected = model(x)
+        model = model.to(memory_format=torch.channels_last)
+        got = model(x.contiguous(memory_format=torch.channels_last))
+        ho_cl = model.train().head_outputs(x.contiguous(memory_format=torch.channels_last))
+        ho = model.to(memory_format=torch.contiguous_format).head_outputs(x)
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-3)
+    # Batch-statistics BN at random init amplifies rounding differences: a looser tolerance in train mode.
+    torch.testing.assert_close(ho_cl.boxes_cxcywh, ho.boxes_cxcywh, rtol=1e-2, atol=1e-2)
+    torch.testing.assert_close(ho_cl.class_logits, ho.class_logits, rtol=1e-2, atol=1e-2)

@@ -1,0 +1,176 @@
+"""Training engine: recipe pieces, exact resume after an interruption, and a tiny overfitting run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from activescrew.detection.engine.config import AugmentConfig, TrainConfig
+from activescrew.detection.engine.trainer import (
+    ModelEMA,
+    load_state,
+    lr_at,
+    optimizer_from_flat,
+    optimizer_to_flat,
+    param_groups,
+    resolve_runtime,
+    save_state,
+    train,
+)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def make_squares(root: Path, n: int = 4, size: int = 128, seed: int = 0) -> Path:
+    """COCO dataset: noise with a white square (hex_screw) left and an orange one (hex_nut) right."""
+    rng = np.random.default_rng(seed)
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    images, anns = [], []
+    half = size // 2
+    for i in range(n):
+        img = rng.integers(0, 90, (size, size, 3), dtype=np.uint8)
+        for k in range(2):
+            s = int(rng.integers(size // 6, size // 4))
+            x = int(rng.integers(4 + half * k, half * (k + 1) - s - 4))
+            y = int(rng.integers(4, size - s - 4))
+            img[y : y + s, x : x + s] = (255, 255, 255) if k == 0 else (255, 60, 0)
+            anns.append({"id": len(anns) + 1, "image_id": i + 1, "category_id": k + 1, "bbox": [x, y, s, s],
+                         "area": s * s, "iscrowd": 0})
+        cv2.imwrite(str(root / "images" / f"{i}.png"), img[..., ::-1])
+        images.append({"id": i + 1, "file_name": f"{i}.png", "width": size, "height": size})
+    cats = [{"id": 1, "name": "hex_screw"}, {"id": 2, "name": "hex_nut"}]
+    (root / "annotations.json").write_text(json.dumps({"images": images, "annotations": anns, "categories": cats}))
+    return root
+
+
+def test_recipe_defaults_and_schedule() -> None:
+    cfg = TrainConfig()
+    assert (cfg.epochs, cfg.batch_size, cfg.momentum, cfg.weight_decay) == (300, 32, 0.937, 5e-4)
+    assert cfg.lr == pytest.approx(0.01)
+    assert TrainConfig(batch_size=8).lr == pytest.approx(0.0025)  # linear scaling
+    cfg = TrainConfig(epochs=20, warmup_epochs=2, no_aug_epochs=5, batch_size=32)
+    ipe = 10
+    assert lr_at(cfg, 0, ipe) == 0.0
+    assert lr_at(cfg, 10, ipe) == pytest.approx(0.01 * 0.25)  # quadratic warm-up, half way
+    assert lr_at(cfg, 20, ipe) == pytest.approx(0.01)
+    mid = 20 + (150 - 20) // 2
+    assert lr_at(cfg, mid, ipe) == pytest.approx(0.0005 + 0.5 * 0.0095, rel=1e-6)  # cosine half way
+    assert lr_at(cfg, 150, ipe) == pytest.approx(0.0005) == lr_at(cfg, 199, ipe)  # flat in no-aug epochs
+    assert TrainConfig.from_dict(json.loads(TrainConfig(radial="linear").to_json())) == TrainConfig(radial="linear")
+    with pytest.raises(ValueError, match="img_size"):
+        TrainConfig(img_size=100)
+
+
+def test_weight_decay_not_on_bn_or_bias() -> None:
+    model = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3, bias=True), torch.nn.BatchNorm2d(4))
+    no_decay, decay = param_groups(model, 5e-4)
+    assert decay["weight_decay"] == 5e-4 and no_decay["weight_decay"] == 0.0
+    assert [p.shape for p in decay["params"]] == [torch.Size([4, 3, 3, 3])]
+    assert len(no_decay["params"]) == 3  # conv bias, BN weight, BN bias
+
+
+def test_runtime_detection(monkeypatch: pytest.MonkeyPatch) -> None:
+    rt = resolve_runtime(TrainConfig(device="cpu", precision="fp32"))
+    assert rt.device.type == "cpu" and rt.amp_dtype is None and rt.world_size == 1 and not rt.channels_last
+    rt = resolve_runtime(TrainConfig(device="cpu", precision="bf16"))
+    assert rt.amp_dtype is torch.bfloat16 and rt.channels_last
+    monkeypatch.setenv("WORLD_SIZE", "4")
+    monkeypatch.setenv("RANK", "2")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    rt = resolve_runtime(TrainConfig(device="cpu", precision="fp32"))
+    assert (rt.world_size, rt.rank, rt.local_rank) == (4, 2, 1)
+    assert torch.nn.parallel.DistributedDataParallel is not None
+    with pytest.raises(ValueError, match="fp16"):
+        resolve_runtime(TrainConfig(device="cpu", precision="fp16"))
+
+
+def test_state_round_trip_without_pickle(tmp_path: Path) -> None:
+    model = torch.nn.Linear(3, 2)
+    opt = torch.optim.SGD(param_groups(model, 1e-4), lr=0.1, momentum=0.9, nesterov=True)
+    model(torch.ones(1, 3)).sum().backward()
+    opt.step()
+    tensors, scalars = optimizer_to_flat(opt)
+    save_state(tmp_path, 0, tensors, {"optimizer": scalars})
+    save_state(tmp_path, 1, tensors, {"optimizer": scalars, "epoch": 1})
+    assert sorted(p.name for p in (tmp_path / "state").iterdir()) == ["epoch_0001.json", "epoch_0001.safetensors"]
+    t2, s2 = load_state(tmp_path)
+    opt2 = torch.optim.SGD(param_groups(model, 1e-4), lr=0.5, momentum=0.9, nesterov=True)
+    optimizer_from_flat(opt2, t2, s2["optimizer"])
+    for a, b in zip(opt.state.values(), opt2.state.values(), strict=True):
+        assert torch.equal(a["momentum_buffer"], b["momentum_buffer"])
+    assert opt2.param_groups[0]["lr"] == 0.1
+    # a JSON whose tensors were not written (kill between the two writes) is not used
+    (tmp_path / "state" / "epoch_0002.json").write_text(json.dumps({"state_id": "other", "epoch": 2}))
+    assert load_state(tmp_path)[1]["epoch"] == 1
+
+
+def test_ema_ramps_in() -> None:
+    model = torch.nn.Linear(1, 1, bias=False)
+    torch.nn.init.zeros_(model.weight)
+    ema = ModelEMA(model, 0.9998)
+    with torch.no_grad():
+        model.weight.fill_(1.0)
+    ema.update(model)  # decay ~ 0.9998 * (1 - exp(-1/2000)) ~ 5e-4: the EMA follows the model at first
+    assert ema.module.weight.item() == pytest.approx(1 - 0.9998 * (1 - math.exp(-1 / 2000)), rel=1e-6)
+
+
+def small_cfg(data: Path, out: Path, **kw) -> TrainConfig:
+    base = {"data": str(data), "out": str(out), "model": "yolox-nano", "epochs": 3, "batch_size": 2, "img_size": 64,
+            "warmup_epochs": 1, "no_aug_epochs": 1, "multiscale_range": 1, "multiscale_interval": 1,
+            "val_fraction": 0.25, "device": "cpu", "precision": "fp32", "eval_interval": 1,
+            "augment": AugmentConfig(mixup_prob=0.5)}
+    base.update(kw)
+    return TrainConfig(**base)  # type: ignore[arg-type]
+
+
+def test_resume_after_interruption_reproduces_the_run(tmp_path: Path) -> None:
+    data = make_squares(tmp_path / "data", n=5, size=96)
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    train(small_cfg(data, full), progress=False)
+    train(small_cfg(data, cut), stop_after_epoch=1, progress=False)  # "killed" after epoch 1
+    assert load_state(cut)[1]["epoch"] == 0
+    train(small_cfg(data, cut), resume=cut, progress=False)
+    ta, sa = load_state(full)
+    tb, sb = load_state(cut)
+    assert ta.keys() == tb.keys()
+    assert any(k.startswith("optim.") for k in ta) and any(k.startswith("ema.") for k in ta)
+    for k in ta:
+        assert torch.equal(ta[k], tb[k]), k
+    for k in ("epoch", "iteration", "best_map75", "ema_updates"):
+        assert sa[k] == sb[k], k
+    # a longer --epochs continues the same run
+    train(small_cfg(data, cut, epochs=4), resume=cut, progress=False)
+    assert load_state(cut)[1]["epoch"] == 3
+    rows = list(csv.DictReader((cut / "metrics.csv").read_text().splitlines()))
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
+    for name in ("last.safetensors", "last.json", "config.json", "loss_curve.png", "pr_curve.png"):
+        assert (cut / name).is_file(), name
+    # best = highest mAP75 seen; never replaced by a worse epoch
+    best = json.loads((cut / "best.json").read_text())["metrics"]["mAP75"]
+    assert best == pytest.approx(max(float(r["mAP75"]) for r in rows))
+
+
+@pytest.mark.slow
+def test_tiny_run_overfits(tmp_path: Path) -> None:
+    data = make_squares(tmp_path / "data", n=4, size=128)
+    # One batch of 4 images per epoch; a short run moves the weights faster than BN's running statistics
+    # follow (momentum 0.03), so the evaluated model gets PreciseBN statistics.
+    cfg = small_cfg(data, tmp_path / "run", epochs=90, batch_size=4, img_size=128, lr_per_image=0.005,
+                    warmup_epochs=3, no_aug_epochs=30, multiscale_range=0, ema=False, eval_interval=90,
+                    val_data=str(data), precision="auto", precise_bn_batches=2,
+                    augment=AugmentConfig(mosaic_prob=0.0, hsv_prob=0.0, flip_prob=0.0))
+    metrics = train(cfg, progress=False)
+    assert metrics["mAP50"] >= 0.9, metrics

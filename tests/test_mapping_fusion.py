@@ -1,0 +1,172 @@
+"""Fusion of constructed detections: duplicates merged, neighbours kept apart, class vote, weights."""
+
+import numpy as np
+
+from activescrew.geometry.camera import Intrinsics
+from activescrew.geometry.transforms import look_along
+from activescrew.mapping.fusion import FusionConfig, Observation, ViewRecord, fuse
+
+K = Intrinsics.d435(640, 480)
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def camera_over(point, tilt_deg=0.0, standoff=0.3, azimuth_deg=0.0):
+    """A camera looking at ``point`` from ``tilt_deg`` off the +z surface normal."""
+    t, a = np.radians(tilt_deg), np.radians(azimuth_deg)
+    direction = np.array([np.sin(t) * np.cos(a), np.sin(t) * np.sin(a), np.cos(t)])
+    return look_along(direction, point, standoff, np.array([1.0, 0.0, 0.0]))
+
+
+def box_around(point, T, half_px=12.0):
+    p = np.linalg.inv(T) @ np.append(point, 1.0)
+    u, v = K.fx * p[0] / p[2] + K.cx + 0.5, K.fy * p[1] / p[2] + K.cy + 0.5
+    return np.array([u - half_px, v - half_px, u + half_px, v + half_px])
+
+
+def obs(point, view_id, cls="hex_screw", tilt=0.0, score=0.9, offset=(0.0, 0.0, 0.0), aim=None, azimuth=0.0):
+    aim = np.asarray(point if aim is None else aim, dtype=float)
+    T = camera_over(aim, tilt, azimuth_deg=azimuth)
+    p = np.asarray(point, dtype=float) + np.asarray(offset)
+    return Observation(
+        position_base_m=p,
+        axis_base=UP.copy(),
+        class_name=cls,
+        score=score,
+        view_id=view_id,
+        T_base_camera=T,
+        plane_inliers=500,
+        box_xyxy=box_around(p, T),
+        intrinsics=K,
+    )
+
+
+def test_duplicates_from_several_views_merge_into_one_screw():
+    rng = np.random.default_rng(0)
+    p = np.array([0.6, 0.1, 0.12])
+    observations = [obs(p, v, tilt=t, offset=rng.normal(0, 0.0005, 3)) for v, t in enumerate((0, 10, 25, 40))]
+    screws = fuse(observations)
+    assert len(screws) == 1
+    assert screws[0].views == 4
+    assert np.linalg.norm(screws[0].position_base_m - p) < 0.001
+
+
+def test_near_neighbours_stay_apart():
+    a, b = np.array([0.6, 0.1, 0.12]), np.array([0.6, 0.118, 0.12])  # 18 mm apart, like a tight screw row
+    observations = []
+    for v, t in enumerate((0, 20, 35)):
+        observations += [obs(a, v, tilt=t, aim=(a + b) / 2), obs(b, v, tilt=t, aim=(a + b) / 2)]
+    screws = fuse(observations)
+    assert len(screws) == 2
+    found = sorted(screws, key=lambda s: s.position_base_m[1])
+    assert np.linalg.norm(found[0].position_base_m - a) < 1e-3
+    assert np.linalg.norm(found[1].position_base_m - b) < 1e-3
+    assert all(s.views == 3 for s in screws)
+
+
+def test_two_detections_in_one_view_are_never_one_screw():
+    a = np.array([0.6, 0.1, 0.12])
+    cfg = FusionConfig(associate_radius_m=0.05)
+    screws = fuse([obs(a, 0), obs(a + [0.008, 0, 0], 0, aim=a)], cfg)
+    assert len(screws) == 2
+
+
+def test_class_is_voted_and_confidence_reflects_disagreement():
+    p = np.array([0.5, -0.1, 0.1])
+    observations = [obs(p, v, tilt=t) for v, t in enumerate((0.5, 5, 10))] + [
+        obs(p, 3, cls="hex_nut", tilt=5)
+    ]
+    screws = fuse(observations)
+    assert len(screws) == 1
+    assert screws[0].class_name == "hex_screw"
+    unanimous = fuse([obs(p, v, tilt=t) for v, t in enumerate((0.5, 5, 10))])[0]
+    assert screws[0].confidence < unanimous.confidence
+
+
+def test_aligned_views_weigh_more_and_give_the_axis():
+    p = np.array([0.5, 0.0, 0.1])
+    aligned = obs(p, 0, tilt=0.5)
+    tilted_axis = np.array([0.0, np.sin(0.05), np.cos(0.05)])
+    oblique = Observation(
+        position_base_m=p + [0.004, 0, 0],
+        axis_base=tilted_axis,
+        class_name="hex_screw",
+        score=0.9,
+        view_id=1,
+        T_base_camera=camera_over(p, 45),
+        intrinsics=K,
+        box_xyxy=box_around(p, camera_over(p, 45)),
+    )
+    screw = fuse([oblique, aligned])[0]
+    assert np.linalg.norm(screw.position_base_m - p) < 0.0005  # the 4 mm oblique error barely moves it
+    assert np.allclose(screw.axis_base, UP)
+    assert screw.aligned and not screw.needs_revisit
+
+
+def test_screw_seen_once_obliquely_is_kept_and_flagged_for_revisit():
+    p = np.array([0.5, 0.0, 0.1])
+    screws = fuse([obs(p, 0, tilt=40)])
+    assert len(screws) == 1
+    assert screws[0].needs_revisit
+
+
+def test_oblique_box_centre_error_folds_into_the_aligned_screw():
+    """A 12 mm oblique error exceeds the association radius, but the aligned estimate lies in its box."""
+    p = np.array([0.5, 0.0, 0.1])
+    T = camera_over(p, 40)
+    off = p + np.array([0.012, 0.0, 0.0])
+    oblique = Observation(
+        position_base_m=off,
+        axis_base=UP,
+        class_name="hex_screw",
+        score=0.9,
+        view_id=2,
+        T_base_camera=T,
+        box_xyxy=box_around(p, T, 20.0),
+        intrinsics=K,
+    )
+    screws = fuse([obs(p, 0), obs(p, 1, tilt=2), oblique])
+    assert len(screws) == 1
+    assert screws[0].views == 3
+
+
+def test_views_that_should_have_seen_a_detection_lower_its_confidence():
+    p = np.array([0.5, 0.0, 0.1])
+    ghost = obs(p, 0, tilt=10)
+    views = []
+    for v in (1, 2, 3, 4, 5):
+        T = camera_over(p, 4 * v)
+        depth = np.full((480, 640), 0.3, np.float32)  # the surface is where the screw would be
+        views.append(ViewRecord(v, T, K, depth))
+    assert len(fuse([ghost], views=views)) == 0
+    occluded = [
+        ViewRecord(v.view_id, v.T_base_camera, K, np.full((480, 640), 0.2, np.float32)) for v in views
+    ]
+    assert len(fuse([ghost], views=occluded)) == 1  # something was in front of it: no evidence against it
+
+
+def test_single_unreliable_sighting_is_dropped_only_when_asked():
+    p = np.array([0.5, 0.0, 0.1])
+    o = obs(p, 0, tilt=10)
+    cut = Observation(**{**o.__dict__, "truncated": True})
+    assert fuse([cut]) == []
+    kept = fuse([cut], FusionConfig(drop_unreliable_single_view=False))
+    assert len(kept) == 1 and kept[0].needs_revisit
+
+
+def test_oblique_box_centre_is_taken_at_mid_height_of_the_head():
+    from types import SimpleNamespace
+
+    from activescrew.mapping.scan import oblique_top_centre
+
+    n = np.array([0.0, -np.sin(0.7), -np.cos(0.7)])  # surface tilted 40 deg, normal toward the camera
+    p0 = np.array([0.02, 0.05, 0.40])  # foot of the screw axis on the surface, camera frame
+    h = 0.007
+    mid = p0 + n * h / 2
+    u, v = K.fx * mid[0] / mid[2] + K.cx + 0.5, K.fy * mid[1] / mid[2] + K.cy + 0.5
+    box = np.array([u - 9, v - 7, u + 9, v + 7])
+    fit = SimpleNamespace(
+        plane=SimpleNamespace(normal=n, offset_m=float(n @ p0)), head_height_m=h, top_centre_m=np.zeros(3)
+    )
+    assert np.linalg.norm(oblique_top_centre(fit, box, K, 0.5) - (p0 + n * h)) < 1e-6
+    # fit_screw's own rule (the ray meets the raised plane) lands off the axis by h/2 * tan(40 deg)
+    assert np.linalg.norm(oblique_top_centre(fit, box, K, 1.0) - (p0 + n * h)) > 0.002

@@ -1,0 +1,63 @@
+"""Scan plans: every tile covered by a reachable view, and packs wider than the reach."""
+
+import numpy as np
+import pytest
+
+from activescrew.geometry.camera import Intrinsics
+from activescrew.geometry.transforms import invert
+from activescrew.hardware.safety import SafetyLimits
+from activescrew.mapping.plan import ScanConfig, ik_reachability, patches_from_box, plan_scan
+from activescrew.sim.config import default_T_flange_camera
+
+K = Intrinsics.d435(640, 480)
+REACH = ik_reachability(default_T_flange_camera(), SafetyLimits())
+
+
+def test_a_pack_within_reach_needs_one_base_position():
+    # top and the two ends; the far side faces away from the robot, the near side is at its base
+    patches = [
+        p
+        for p in patches_from_box([0.42, -0.4, 0.0], [0.82, 0.4, 0.15])
+        if p.name not in ("side_+x", "side_-x")
+    ]
+    plan = plan_scan(patches, K, REACH)
+    assert not plan.uncovered, plan.message
+    assert len(plan.base_positions) == 1
+    assert all(v.base_index == 0 and REACH(v.T_ref_camera) for v in plan.viewpoints)
+    covered = {t for v in plan.viewpoints for t in v.tiles}
+    assert covered == {t.name for t in plan.tiles}
+    # no view was added without covering something new
+    seen: set[str] = set()
+    for v in plan.viewpoints:
+        assert set(v.tiles) - seen
+        seen |= set(v.tiles)
+
+
+def test_the_far_side_of_a_pack_is_reported_unseen():
+    plan = plan_scan(patches_from_box([0.42, -0.4, 0.0], [0.82, 0.4, 0.15]), K, REACH)
+    assert any(t.startswith("side_+x") for t in plan.uncovered)
+    assert "side_+x" in plan.message
+
+
+def test_a_pack_wider_than_the_reach_gives_a_clear_message():
+    patches = patches_from_box([0.4, -1.3, 0.0], [0.8, 1.3, 0.12], sides=False)
+    plan = plan_scan(patches, K, REACH)
+    assert plan.uncovered
+    assert "reach" in plan.message and "base position" in plan.message
+
+
+def test_a_pack_wider_than_the_reach_gets_several_base_positions():
+    patches = patches_from_box([0.4, -1.3, 0.0], [0.8, 1.3, 0.12], sides=False)
+    plan = plan_scan(patches, K, REACH, ScanConfig(), base_positions="auto")
+    assert not plan.uncovered, plan.message
+    assert len(plan.base_positions) >= 2
+    assert np.allclose(plan.base_positions[0], np.eye(4))
+    for v in plan.viewpoints:
+        assert REACH(invert(plan.base_positions[v.base_index]) @ v.T_ref_camera)
+        assert np.allclose(plan.T_base_camera(v), invert(plan.base_positions[v.base_index]) @ v.T_ref_camera)
+    assert f"{len(plan.base_positions)} base positions" in plan.message
+
+
+def test_bad_box_is_refused():
+    with pytest.raises(ValueError, match="must exceed"):
+        patches_from_box([0.5, 0, 0], [0.4, 1, 1])

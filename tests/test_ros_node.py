@@ -1,0 +1,247 @@
+"""The ``activescrew`` ROS 2 node end to end, in a network namespace with only loopback.
+
+tests/ros_netns_runner.py runs the node and a client node inside ``unshare -n`` (no packet leaves the
+machine) and records what the node published; these tests judge that record. The detector is a
+detector double built from the simulator's truth (``SimTruthDetector``), so the boxes are exact and
+what is tested is conversion, localisation plumbing, frames and the outputs.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.conftest import REPO
+
+RUNNER = REPO / "tests" / "ros_netns_runner.py"
+SCREW_KEYS = {"class", "score", "box_xyxy", "position_camera_m", "axis_camera"}
+POSITION_TOL_M = 0.002  # the loop's localisation tolerance
+AXIS_TOL_DEG = 2.0
+
+
+def _namespace_problem() -> str | None:
+    """Why a loopback-only network namespace cannot be made here (None when it can)."""
+    for tool in ("unshare", "ip"):
+        if shutil.which(tool) is None:
+            return f"`{tool}` not found: cannot make a network namespace for DDS"
+    probe = subprocess.run(
+        ["unshare", "-n", "sh", "-c", "ip link set lo up"], capture_output=True, text=True, timeout=20
+    )
+    if probe.returncode != 0:
+        return f"cannot make a network namespace (unshare -n; needs root): {probe.stderr.strip()}"
+    return None
+
+
+def _run_in_namespace(out: Path, *args: str) -> dict[str, Any]:
+    """Run the runner in a fresh loopback-only network namespace (skips when one cannot be made)."""
+    pytest.importorskip(
+        "rclpy", exc_type=ImportError, reason="rclpy is not importable: install the ros extra (pip install -e '.[ros]')"
+    )
+    problem = _namespace_problem()
+    if problem:
+        pytest.skip(problem)
+    proc = subprocess.run(
+        ["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$0" "$@"', sys.executable, str(RUNNER), str(out),
+         *args],
+        capture_output=True, text=True, timeout=240, cwd=REPO,
+    )
+    assert proc.returncode == 0, f"runner failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return dict(json.loads((out / "result.json").read_text()))
+
+
+@pytest.fixture(scope="module")
+def ros_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    if importlib.util.find_spec("mujoco") is None:
+        pytest.skip("mujoco (the sim extra) is needed for the simulated frame")
+    out = tmp_path_factory.mktemp("ros_node")
+    doc = _run_in_namespace(out)
+    with np.load(out / "frame.npz") as frame:
+        doc["frame"] = {k: frame[k] for k in frame.files}
+    return doc
+
+
+def _rotation_from_quaternion(x: float, y: float, z: float, w: float) -> np.ndarray:
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _angle_deg(a: Any, b: Any) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return math.degrees(math.atan2(np.linalg.norm(np.cross(a, b)), float(a @ b)))
+
+
+def _truth_by_box(doc: dict[str, Any]) -> dict[tuple[float, ...], dict[str, Any]]:
+    return {tuple(round(v, 2) for v in t["box_xyxy"]): t for t in doc["truth"]}
+
+
+def test_detect_service_poses_match_sim_truth_with_detector_double(ros_run):
+    s = ros_run["scenarios"]["rgb8_16UC1"]
+    assert s["response"]["success"], s["response"]["message"]
+    assert s["frame_id"] == "camera_color_optical_frame"
+    screws = json.loads(s["detections"])["screws"]
+    assert len(s["poses"]) == len(screws) >= 3
+    truth = _truth_by_box(ros_run)
+    target = next(t for t in ros_run["truth"] if t["screw_id"] == ros_run["target_screw_id"])
+    matched_target = False
+    for pose, screw in zip(s["poses"], screws, strict=True):
+        t = truth[tuple(screw["box_xyxy"])]  # the detector double's boxes are the truth boxes
+        assert screw["class"] == t["class"]
+        position = np.array(pose[:3])
+        z_axis = _rotation_from_quaternion(*pose[3:])[:, 2]
+        np.testing.assert_allclose(position, screw["position_camera_m"], atol=2e-6)
+        assert _angle_deg(z_axis, screw["axis_camera"]) < 0.01
+        if t["visible_fraction"] >= 0.9:
+            assert _angle_deg(z_axis, t["axis_camera"]) < AXIS_TOL_DEG, t
+        if t is target:
+            matched_target = True
+            assert np.linalg.norm(position - np.array(t["position_camera_m"])) < POSITION_TOL_M
+    assert matched_target, "the screw the camera is aligned with was not localised"
+
+
+def test_pose_orientation_is_a_unit_quaternion_with_z_out_of_the_surface(ros_run):
+    for pose in ros_run["scenarios"]["rgb8_16UC1"]["poses"]:
+        q = np.array(pose[3:])
+        assert abs(np.linalg.norm(q) - 1) < 1e-6
+        z_axis = _rotation_from_quaternion(*q)[:, 2]
+        # the camera looks at the surface, so the axis out of it points back toward the camera
+        assert z_axis @ np.array(pose[:3]) < 0
+
+
+def test_detections_json_schema(ros_run):
+    doc = json.loads(ros_run["scenarios"]["rgb8_16UC1"]["detections"])
+    assert set(doc) == {"frame_id", "stamp_s", "screws", "not_localised"}
+    assert doc["frame_id"] == "camera_color_optical_frame" and doc["stamp_s"] > 0
+    width, height = (int(v) for v in ros_run["frame"]["intrinsics"][4:6])
+    for screw in doc["screws"]:
+        assert set(screw) == SCREW_KEYS
+        assert screw["class"] in ("hex_screw", "hex_nut")
+        assert 0.0 <= screw["score"] <= 1.0
+        x1, y1, x2, y2 = screw["box_xyxy"]
+        assert 0 <= x1 < x2 <= width and 0 <= y1 < y2 <= height
+        assert len(screw["position_camera_m"]) == 3 and screw["position_camera_m"][2] > 0.1
+        assert abs(np.linalg.norm(screw["axis_camera"]) - 1) < 1e-4
+
+
+def test_bgr8_and_32FC1_give_the_same_screws_as_rgb8_and_16UC1(ros_run):
+    a, b = ros_run["scenarios"]["rgb8_16UC1"], ros_run["scenarios"]["bgr8_32FC1"]
+    assert b["response"]["success"], b["response"]["message"]
+    sa, sb = json.loads(a["detections"])["screws"], json.loads(b["detections"])["screws"]
+    assert [s["box_xyxy"] for s in sa] == [s["box_xyxy"] for s in sb]
+    for x, y in zip(sa, sb, strict=True):
+        # 16UC1 carries whole millimetres; 32FC1 the float metres
+        assert np.linalg.norm(np.subtract(x["position_camera_m"], y["position_camera_m"])) < 0.001
+        assert _angle_deg(x["axis_camera"], y["axis_camera"]) < 1.0
+
+
+def test_markers_and_annotated_image(ros_run):
+    s = ros_run["scenarios"]["rgb8_16UC1"]
+    n = len(s["poses"])
+    markers = s["markers"]
+    assert markers[0]["action"] == 3  # DELETEALL clears the previous frame's markers
+    assert [m["type"] for m in markers[1:]] == [0, 9] * n  # ARROW + TEXT_VIEW_FACING per screw
+    assert {m["frame_id"] for m in markers} == {"camera_color_optical_frame"}
+    im = s["annotated"]
+    assert (im["encoding"], im["width"], im["height"]) == ("rgb8", 640, 480)
+    assert im["frame_id"] == "camera_color_optical_frame"
+    assert im["changed_pixels"] > 20 * n  # the boxes are drawn
+
+
+@pytest.mark.parametrize(
+    ("name", "reason"),
+    [
+        ("missing_info", "no camera_info received"),
+        ("unknown_encoding", "encoding 'yuv422' not supported"),
+        ("unknown_depth_encoding", "encoding '16SC1' not supported"),
+        ("size_mismatch", "colour is 640x480, depth is 320x240"),
+        ("stale", "stale frame pair"),
+    ],
+)
+def test_bad_input_is_refused_with_reason_and_nothing_published(ros_run, name, reason):
+    s = ros_run["scenarios"][name]
+    assert s["response"]["success"] is False
+    assert reason in s["response"]["message"]
+    assert s["counts"] == {"screws": 0, "detections": 0, "markers": 0, "annotated": 0}
+    warnings = [r for r in ros_run["rosout"] if reason in r["msg"]]
+    assert len(warnings) == 1 and warnings[0]["level"] == 30  # WARN, once
+
+
+@pytest.mark.parametrize(("name", "text"), [("unknown_encoding_again", "yuv422"), ("stale_again", "stale frame pair")])
+def test_a_repeated_problem_is_logged_once(ros_run, name, text):
+    again = ros_run["scenarios"][name]
+    assert again["response"]["success"] is False and text in again["response"]["message"]
+    assert again["counts"] == {"screws": 0, "detections": 0, "markers": 0, "annotated": 0}
+    assert sum(text in r["msg"] for r in ros_run["rosout"]) == 1
+
+
+def test_node_keeps_working_after_bad_input(ros_run):
+    first, later = ros_run["scenarios"]["rgb8_16UC1"], ros_run["scenarios"]["recovered"]
+    assert later["response"]["success"], later["response"]["message"]
+    np.testing.assert_allclose(later["poses"], first["poses"], atol=1e-9)
+
+
+def test_continuous_mode_publishes_without_a_service_call(ros_run):
+    s = ros_run["scenarios"]["continuous"]
+    assert s["counts"]["screws"] == 1 and s["counts"]["detections"] == 1
+    assert len(s["poses"]) == len(ros_run["scenarios"]["rgb8_16UC1"]["poses"])
+
+
+def test_node_output_equals_direct_localisation_of_the_same_frame(ros_run):
+    """What crossed DDS as 32FC1 + bgr8 equals fit_screw on the simulator's own arrays."""
+    from activescrew.active.localize import fit_screw
+    from activescrew.geometry.camera import Intrinsics
+
+    f = ros_run["frame"]
+    fx, fy, cx, cy, w, h = f["intrinsics"]
+    intrinsics = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=int(w), height=int(h))
+    screws = json.loads(ros_run["scenarios"]["bgr8_32FC1"]["detections"])["screws"]
+    for i, screw in enumerate(screws):
+        fit = fit_screw(f["rgb"], f["depth_m"], screw["box_xyxy"], intrinsics, seed=i)
+        np.testing.assert_allclose(screw["position_camera_m"], fit.top_centre_m, atol=2e-6)
+        np.testing.assert_allclose(screw["axis_camera"], fit.plane.normal, atol=2e-6)
+
+
+def test_runner_refuses_to_start_outside_a_namespace():
+    import socket
+
+    if [name for _, name in socket.if_nameindex() if name != "lo"] == []:
+        pytest.skip("this process is itself in a loopback-only namespace")
+    proc = subprocess.run([sys.executable, str(RUNNER), str(Path("/nonexistent"))], capture_output=True,
+                          text=True, timeout=60, cwd=REPO)
+    assert proc.returncode == 3 and "refusing" in proc.stderr
+
+
+def test_cli_starts_the_node_with_a_params_file_and_a_real_detector(tmp_path):
+    """``activescrew ros --weights W --params FILE`` in its own process, reached over loopback DDS.
+
+    W is an untrained YOLOX-nano checkpoint written here; with --conf-threshold 0.99 it finds nothing,
+    so this checks start-up, the parameters file, the service and a clean Ctrl-C, not detection.
+    """
+    torch = pytest.importorskip("torch")
+    from activescrew.detection.checkpoint import save_checkpoint
+    from activescrew.detection.models import build_model
+
+    torch.manual_seed(0)
+    weights, _ = save_checkpoint(tmp_path / "untrained", build_model("yolox-nano", 2).eval(),
+                                 {"class_names": ["hex_screw", "hex_nut"], "input_size": [128, 160]})
+    doc = _run_in_namespace(tmp_path / "out", "cli", str(weights))
+    assert doc["service_up"], doc["cli_output"]
+    assert doc["parameters"] == {"color_topic": "/test/color", "depth_topic": "/test/depth",
+                                 "camera_info_topic": "/test/info", "continuous": False, "max_pair_age_s": 5.0}
+    assert doc["detect"]["success"], doc
+    detections = json.loads(doc["detections"])
+    assert detections["frame_id"] == "cam" and detections["screws"] == []
+    assert doc["cli_returncode"] == 0, doc["cli_output"]

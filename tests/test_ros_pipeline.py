@@ -1,0 +1,50 @@
+"""The node's ROS-free frame processing: boxes that cannot be localised, and the annotated image."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from activescrew.geometry.camera import Intrinsics
+from activescrew.ros.pipeline import FrameResult, LocatedScrew, annotate, locate_screws
+
+
+@dataclass
+class _FixedBoxes:
+    """A detector double: the same boxes for every image."""
+
+    boxes_xyxy: np.ndarray
+    scores: np.ndarray
+    labels: np.ndarray
+    class_names: list[str]
+
+    def detect(self, rgb: np.ndarray) -> _FixedBoxes:
+        return self
+
+
+def test_box_without_depth_is_reported_not_localised_with_the_reason():
+    k = Intrinsics.d435(640, 480)
+    rgb = np.full((480, 640, 3), 100, np.uint8)
+    rgb[220:260, 300:340] = 200  # something bright inside the box for the split
+    depth = np.zeros((480, 640), np.float32)  # no depth anywhere
+    detector = _FixedBoxes(np.array([[300.0, 220.0, 340.0, 260.0]]), np.array([0.8]), np.array([1]), ["hex_nut"])
+    result = locate_screws(rgb, depth, k, detector)
+    assert result.screws == []
+    (skipped,) = result.not_localised
+    assert skipped["class"] == "hex_nut" and skipped["box_xyxy"] == [300.0, 220.0, 340.0, 260.0]
+    assert "background depth points" in skipped["reason"]
+    doc = result.to_json("cam", 12.5)
+    assert doc["frame_id"] == "cam" and doc["stamp_s"] == 12.5 and doc["screws"] == []
+
+
+def test_annotate_draws_boxes_on_a_copy():
+    rgb = np.zeros((60, 80, 3), np.uint8)
+    located = LocatedScrew("hex_screw", 0.9, np.array([10.0, 10.0, 30.0, 30.0]), np.array([0.0, 0.0, 0.3]),
+                           np.array([0.0, 0.0, -1.0]))
+    skipped = {"class": "hex_nut", "score": 0.5, "box_xyxy": [50.0, 20.0, 70.0, 40.0], "reason": "x"}
+    out = annotate(rgb, FrameResult([located], [skipped]))
+    assert rgb.max() == 0  # input untouched
+    # box edges: pixel columns 10..29 are inside [10, 30), so the outline runs along column 10 and 29
+    assert out[20, 10].any() and out[20, 29].any() and not out[20, 20].any()
+    assert tuple(out[30, 50]) == (160, 160, 160)  # not localised: grey
