@@ -39,3 +39,15 @@ class ActiveLoopConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    def screw_fit_options(self) -> dict[str, Any]:
+        """The keyword arguments of ``localize.fit_screw`` that this config sets (all but margin and seed)."""
+        return {
+            "min_background_points": self.min_background_points,
+            "threshold_m": self.ransac_threshold_m,
+            "probability": self.ransac_probability,
+            "max_iterations": self.ransac_max_iterations,
+            "min_depth_m": self.min_depth_m,
+            "max_depth_m": self.max_depth_m,
+            "top_percentile": self.screw_top_percentile,
+        }

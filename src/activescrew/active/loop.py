@@ -233,13 +233,7 @@ class ActiveScrewDetector:
                     box,
                     frame.intrinsics,
                     margin_px=margin,
-                    min_background_points=cfg.min_background_points,
-                    threshold_m=cfg.ransac_threshold_m,
-                    probability=cfg.ransac_probability,
-                    max_iterations=cfg.ransac_max_iterations,
-                    min_depth_m=cfg.min_depth_m,
-                    max_depth_m=cfg.max_depth_m,
-                    top_percentile=cfg.screw_top_percentile,
+                    **cfg.screw_fit_options(),
                     seed=cfg.seed + index,
                 )
                 return fit, margin
@@ -312,13 +306,7 @@ class ActiveScrewDetector:
                     box,
                     frame.intrinsics,
                     margin_px=cfg.margin_px,
-                    min_background_points=cfg.min_background_points,
-                    threshold_m=cfg.ransac_threshold_m,
-                    probability=cfg.ransac_probability,
-                    max_iterations=cfg.ransac_max_iterations,
-                    min_depth_m=cfg.min_depth_m,
-                    max_depth_m=cfg.max_depth_m,
-                    top_percentile=cfg.screw_top_percentile,
+                    **cfg.screw_fit_options(),
                     seed=cfg.seed + 1000 + i,
                 )
             except (SegmentationError, TooFewPoints, PlaneFitError) as exc:
