@@ -2,7 +2,8 @@
 
     .venv/bin/activescrew sim dataset --out data/sim-top --images 800 --seed 100 --views top
     .venv/bin/activescrew sim dataset --out data/sim-val-top --images 80 --seed 9000 --views top
-    .venv/bin/python scripts/train_default_model.py [--epochs 24] [--resume]
+    .venv/bin/python scripts/train_default_model.py                         # 24 epochs
+    .venv/bin/python scripts/train_default_model.py --resume --epochs 36    # the shipped model: 36
 
 The recipe is the paper's (§3.2.2) through `activescrew train`, with the official YOLOX-nano
 augmentation (Mosaic scale 0.5-1.5, no MixUp) instead of the large models' (scale 0.1-2.0, MixUp):
