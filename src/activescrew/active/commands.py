@@ -14,28 +14,38 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
-def _add_loop_options(parser: argparse.ArgumentParser) -> None:
+def add_detector_options(parser: argparse.ArgumentParser) -> None:
+    """--weights, --truth-detector and --conf, shared by the commands that run a detector in the cell."""
     parser.add_argument("--weights", help="detector checkpoint (.safetensors or .onnx); default: the shipped model")
     parser.add_argument(
         "--truth-detector",
         action="store_true",
         help="simulation only: use a detector double that returns the simulator's true boxes",
     )
-    parser.add_argument("--standoff-m", type=float, default=0.30, help="camera-to-screw distance when aligned (0.30)")
-    parser.add_argument("--angle-tol-deg", type=float, default=1.0, help="alignment tolerance, deg (1.0)")
-    parser.add_argument("--max-iterations", type=int, default=5, help="alignment iterations before giving up (5)")
     parser.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold (0.25)")
 
 
-def configure_run(parser: argparse.ArgumentParser) -> None:
+def add_cell_options(parser: argparse.ArgumentParser, verb: str) -> None:
+    """--sim or --robot ur with --host, --camera, --hand-eye and --limits (``verb`` names the action)."""
     where = parser.add_mutually_exclusive_group(required=True)
-    where.add_argument("--sim", action="store_true", help="run in the MuJoCo cell")
-    where.add_argument("--robot", choices=["ur"], help="run on a real UR arm (needs --host and --camera)")
+    where.add_argument("--sim", action="store_true", help=f"{verb} in the MuJoCo cell")
+    where.add_argument("--robot", choices=["ur"], help=f"{verb} on a real UR arm (needs --host and --camera)")
     parser.add_argument("--host", help="UR controller address (no default: set it yourself)")
     parser.add_argument("--camera", choices=["realsense"], help="camera on the real cell")
-    parser.add_argument("--bag", help="RealSense .bag recording to play instead of a live camera")
     parser.add_argument("--hand-eye", help="hand-eye calibration JSON from `activescrew calibrate hand-eye`")
     parser.add_argument("--limits", help="safety limits file (TOML or JSON); default: the conservative defaults")
+
+
+def _add_loop_options(parser: argparse.ArgumentParser) -> None:
+    add_detector_options(parser)
+    parser.add_argument("--standoff-m", type=float, default=0.30, help="camera-to-screw distance when aligned (0.30)")
+    parser.add_argument("--angle-tol-deg", type=float, default=1.0, help="alignment tolerance, deg (1.0)")
+    parser.add_argument("--max-iterations", type=int, default=5, help="alignment iterations before giving up (5)")
+
+
+def configure_run(parser: argparse.ArgumentParser) -> None:
+    add_cell_options(parser, "run")
+    parser.add_argument("--bag", help="RealSense .bag recording to play instead of a live camera")
     parser.add_argument("--seed", type=int, default=0, help="simulated pack and start view (0)")
     parser.add_argument("--start", choices=["oblique", "top"], default="oblique", help="simulated start view")
     parser.add_argument("--json", dest="json_out", help="write the result JSON here")

@@ -9,15 +9,10 @@ from typing import Any
 
 
 def configure_map(parser: argparse.ArgumentParser) -> None:
-    where = parser.add_mutually_exclusive_group(required=True)
-    where.add_argument("--sim", action="store_true", help="map a simulated pack in the MuJoCo cell")
-    where.add_argument("--robot", choices=["ur"], help="map on a real UR arm (needs --host and --camera)")
-    parser.add_argument("--host", help="UR controller address (no default: set it yourself)")
-    parser.add_argument("--camera", choices=["realsense"], help="camera on the real cell")
-    parser.add_argument("--hand-eye", help="hand-eye calibration JSON from `activescrew calibrate hand-eye`")
-    parser.add_argument(
-        "--limits", help="safety limits file (TOML or JSON); default: the conservative defaults"
-    )
+    from activescrew.active.commands import add_cell_options, add_detector_options
+
+    add_cell_options(parser, "map the pack")
+    add_detector_options(parser)
     parser.add_argument(
         "--pack-box",
         help="real cell: pack bounding box in the base frame, 'xmin,ymin,zmin,xmax,ymax,zmax' in m",
@@ -29,15 +24,6 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
         help="one base position (default) or plan mobile-base positions for large packs",
     )
     parser.add_argument("--seed", type=int, default=0, help="simulated pack (0)")
-    parser.add_argument(
-        "--weights", help="detector checkpoint (.safetensors or .onnx); default: the shipped model"
-    )
-    parser.add_argument(
-        "--truth-detector",
-        action="store_true",
-        help="simulation only: use a detector double that returns the simulator's true boxes",
-    )
-    parser.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold (0.25)")
     parser.add_argument("--no-revisit", action="store_true", help="do not revisit screws seen only obliquely")
     parser.add_argument("--json", dest="json_out", help="write map.json here")
     parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder")
