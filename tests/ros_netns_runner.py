@@ -27,17 +27,24 @@ def _only_loopback() -> list[str]:
     return sorted(name for _, name in socket.if_nameindex() if name != "lo")
 
 
-def main(out_dir: Path) -> int:
+def _isolate(out_dir: Path) -> bool:
+    """Refuse outside a loopback-only namespace; else set up an isolated DDS environment in out_dir."""
     others = _only_loopback()
     if others:
         print(f"refusing to start ROS 2 outside a loopback-only namespace: interfaces {others}", file=sys.stderr)
-        return 3
+        return False
     out_dir.mkdir(parents=True, exist_ok=True)
     # isolate DDS further: own domain, UDP on loopback only (no shared-memory segments in /dev/shm)
     os.environ["ROS_DOMAIN_ID"] = str(random.Random().randint(1, 100))
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
     os.environ["ROS_LOG_DIR"] = str(out_dir / "ros_log")
+    return True
+
+
+def main(out_dir: Path) -> int:
+    if not _isolate(out_dir):
+        return 3
     os.environ.setdefault("MUJOCO_GL", "egl")
 
     from activescrew.active.truth import SimTruthDetector
@@ -223,15 +230,8 @@ def main(out_dir: Path) -> int:
 
 def main_cli(out_dir: Path, weights: str) -> int:
     """Start ``activescrew ros --weights W --params FILE`` as its own process and talk to it over DDS."""
-    others = _only_loopback()
-    if others:
-        print(f"refusing to start ROS 2 outside a loopback-only namespace: interfaces {others}", file=sys.stderr)
+    if not _isolate(out_dir):
         return 3
-    out_dir.mkdir(parents=True, exist_ok=True)
-    os.environ["ROS_DOMAIN_ID"] = str(random.Random().randint(1, 100))
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    os.environ["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
-    os.environ["ROS_LOG_DIR"] = str(out_dir / "ros_log")
     params = out_dir / "params.yaml"
     params.write_text(
         "activescrew:\n  ros__parameters:\n    color_topic: /test/color\n    depth_topic: /test/depth\n"

@@ -270,15 +270,10 @@ def _second_looks(
             if T0[2, 3] < floor_z + cfg.min_camera_height_m:
                 continue
             for b, T_ref_base in enumerate(bases):
-                T_base_ref = invert(T_ref_base)
-                for roll in cfg.rolls_deg:
-                    T = _rolled(T0, roll)
-                    if reachable(T_base_ref @ T):
-                        options.append((T, b, {j for j, tj in enumerate(tiles) if _sees(T, tj, k, cfg)}))
-                        break
-                else:
-                    continue
-                break
+                T = _reachable_roll(T0, T_ref_base, cfg, reachable)
+                if T is not None:
+                    options.append((T, b, {j for j, tj in enumerate(tiles) if _sees(T, tj, k, cfg)}))
+                    break
 
     def new_directions(o: tuple[FloatArray, int, set[int]]) -> set[int]:
         z = o[0][:3, 2]
@@ -301,6 +296,18 @@ def _second_looks(
                 axes[j].append(T[:3, 2])
         need -= gains[best]
     return out
+
+
+def _reachable_roll(
+    T0: FloatArray, T_ref_base: FloatArray, cfg: ScanConfig, reachable: Reachable
+) -> FloatArray | None:
+    """The first of ``cfg.rolls_deg`` that makes view T0 reachable from this base position, or None."""
+    T_base_ref = invert(T_ref_base)
+    for roll in cfg.rolls_deg:
+        T = _rolled(T0, roll)
+        if reachable(T_base_ref @ T):
+            return T
+    return None
 
 
 def _rolled(T: FloatArray, roll_deg: float) -> FloatArray:
@@ -368,14 +375,11 @@ def plan_scan(
         if T0[2, 3] < floor_z + cfg.min_camera_height_m:
             continue
         for b, T_ref_base in enumerate(bases):
-            T_base_ref = invert(T_ref_base)
-            for roll in cfg.rolls_deg:
-                T = _rolled(T0, roll)
-                if reachable(T_base_ref @ T):
-                    seen = {i for i, t in enumerate(tiles) if _sees(T, t, intrinsics, cfg)}
-                    if seen:
-                        options.append((T, kind, b, seen))
-                    break
+            T = _reachable_roll(T0, T_ref_base, cfg, reachable)
+            if T is not None:
+                seen = {i for i, t in enumerate(tiles) if _sees(T, t, intrinsics, cfg)}
+                if seen:
+                    options.append((T, kind, b, seen))
     uncovered = set(range(len(tiles)))
     chosen: list[tuple[FloatArray, str, int, list[int]]] = []
     used_bases: list[int] = []
