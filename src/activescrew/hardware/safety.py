@@ -252,6 +252,18 @@ class SafetyLimits:
                 raise UnsafeMotion(f"requested {name} must be positive and finite, got {value!r}")
         return min(speed_m_s, self.max_speed_m_s), min(acceleration_m_s2, self.max_acceleration_m_s2)
 
+    def _checked_move(
+        self, T_current: ArrayLike, T_target: ArrayLike
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Both poses validated (rigid, inside the workspace); returns them, the translation and rotation vector."""
+        T_cur = _rigid(T_current, "current T_base_tcp")
+        T_tgt = _rigid(T_target, "target T_base_tcp")
+        self.check_position(T_cur[:3, 3], "current TCP")
+        self.check_position(T_tgt[:3, 3], "target TCP")
+        delta_t = T_tgt[:3, 3] - T_cur[:3, 3]
+        w = rotvec_from_rotation(T_cur[:3, :3].T @ T_tgt[:3, :3])
+        return T_cur, T_tgt, delta_t, w
+
     def limit_step(self, T_base_tcp_current: ArrayLike, T_base_tcp_target: ArrayLike) -> FloatArray:
         """The command actually sent: a step from the current toward the target TCP pose, capped.
 
@@ -261,12 +273,7 @@ class SafetyLimits:
         rigid transform, the current pose or the target lies outside the workspace or inside a
         keep-out box, or the straight step would cross a keep-out box.
         """
-        T_cur = _rigid(T_base_tcp_current, "current T_base_tcp")
-        T_tgt = _rigid(T_base_tcp_target, "target T_base_tcp")
-        self.check_position(T_cur[:3, 3], "current TCP")
-        self.check_position(T_tgt[:3, 3], "target TCP")
-        delta_t = T_tgt[:3, 3] - T_cur[:3, 3]
-        w = rotvec_from_rotation(T_cur[:3, :3].T @ T_tgt[:3, :3])
+        T_cur, T_tgt, delta_t, w = self._checked_move(T_base_tcp_current, T_base_tcp_target)
         dist, angle = float(np.linalg.norm(delta_t)), float(np.linalg.norm(w))
         fraction = 1.0
         if dist > self.max_step_translation_m * (1 + _CAP_RTOL):
@@ -317,12 +324,7 @@ def plan_steps(
     Raises UnsafeMotion as :meth:`SafetyLimits.limit_step` does.
     """
     lim = limits or SafetyLimits()
-    T_cur = _rigid(T_current, "current T_base_tcp")
-    T_tgt = _rigid(T_target, "target T_base_tcp")
-    lim.check_position(T_cur[:3, 3], "current TCP")
-    lim.check_position(T_tgt[:3, 3], "target TCP")
-    delta_t = T_tgt[:3, 3] - T_cur[:3, 3]
-    w = rotvec_from_rotation(T_cur[:3, :3].T @ T_tgt[:3, :3])
+    T_cur, T_tgt, delta_t, w = lim._checked_move(T_current, T_target)
     dist, angle = float(np.linalg.norm(delta_t)), float(np.linalg.norm(w))
     if dist < 1e-12 and angle < 1e-12:
         return []
