@@ -24,7 +24,8 @@ import numpy as np
 TARGETS = {"recall": 0.99, "precision": 0.99, "median_position_error_mm": 1.5, "median_axis_error_deg": 1.0}
 
 
-def run_pack(seed: int, weights: str | None, conf: float) -> dict[str, Any]:
+def run_pack(seed: int, weights: str | None, conf: float, look_past_views: int) -> dict[str, Any]:
+    from activescrew.mapping.scan import MapConfig
     from activescrew.mapping.simulation import map_simulated_pack
     from activescrew.sim import SimCell
 
@@ -38,7 +39,7 @@ def run_pack(seed: int, weights: str | None, conf: float) -> dict[str, Any]:
             from activescrew.active.truth import SimTruthDetector
 
             detector = SimTruthDetector(cell)
-        result, truth = map_simulated_pack(cell, detector)
+        result, truth = map_simulated_pack(cell, detector, MapConfig(look_past_views=look_past_views))
     cycle = result.cycle()
     return {
         "seed": seed,
@@ -60,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--first-seed", type=int, default=10_000, help="first pack seed (10000, held out)")
     parser.add_argument("--weights", help="detector checkpoint; default: the simulator-truth detector double")
     parser.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold (0.25)")
+    parser.add_argument("--look-past-views", type=int, default=0,
+                        help="at most this many look-past views per pack (0 = off, the MapConfig default)")
     parser.add_argument("--json", dest="json_out", help="write the rows and the summary here")
     args = parser.parse_args(argv)
     if args.first_seed < 10_000:
@@ -71,14 +74,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     rows = []
     for i in range(args.packs):
-        row = run_pack(args.first_seed + i, args.weights, args.conf)
+        row = run_pack(args.first_seed + i, args.weights, args.conf, args.look_past_views)
         rows.append(row)
         print(
             f"pack {row['seed']}: {row['map_screws']}/{row['truth_screws']} screws, {row['wall_s']} s wall",
             file=sys.stderr,
         )
 
-    print(f"Whole-pack map, {label}, packs {args.first_seed}..{args.first_seed + args.packs - 1}\n")
+    print(
+        f"Whole-pack map, {label}, packs {args.first_seed}..{args.first_seed + args.packs - 1}, "
+        f"look-past views <= {args.look_past_views}\n"
+    )
     print(
         "| pack | screws (truth / map) | recall | precision | median pos. err. (mm) | median axis err. (deg) "
         "| unaligned | cycle per screw (s) |"
@@ -128,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     views = sum(r["cycle"]["views"] for r in rows)
     loops = sum(r["cycle"]["active_loops"] for r in rows)
     print(
-        f"\n{views / len(rows):.1f} captures and {loops / len(rows):.1f} active-loop runs per pack; "
+        f"\n{views / len(rows):.1f} captures ({sum(r['cycle']['look_past_views'] for r in rows) / len(rows):.1f} "
+        f"look-past) and {loops / len(rows):.1f} active-loop runs per pack; "
         f"{sum(r['skipped_viewpoints'] for r in rows)} scan viewpoints skipped in all"
     )
     if args.json_out:

@@ -1,14 +1,25 @@
-"""Train the shipped default detector (YOLOX-nano on simulated top views); see src/activescrew/models/MODEL_CARD.md.
+"""Train the shipped default detector (YOLOX-nano on simulated views); see src/activescrew/models/MODEL_CARD.md.
+
+Stage 1, 480 px from random weights on top views (the paper's top-view bias):
 
     .venv/bin/activescrew sim dataset --out data/sim-top --images 800 --seed 100 --views top
     .venv/bin/activescrew sim dataset --out data/sim-val-top --images 80 --seed 9000 --views top
     .venv/bin/python scripts/train_default_model.py                         # 24 epochs
-    .venv/bin/python scripts/train_default_model.py --resume --epochs 36    # the shipped model: 36
+    .venv/bin/python scripts/train_default_model.py --resume --epochs 36    # 36 epochs
+
+Stage 2, fine-tuned at 640 px from stage 1, on top views or on mixed views (the paper's view-bias
+comparison: only the training views differ):
+
+    .venv/bin/activescrew sim dataset --out data/sim-mixed --images 800 --seed 100 --views mixed
+    .venv/bin/python scripts/train_default_model.py --stage ft640 --views top      # runs/ft640-top
+    .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed    # runs/ft640-mixed
 
 The recipe is the paper's (§3.2.2) through `activescrew train`, with the official YOLOX-nano
 augmentation (Mosaic scale 0.5-1.5, no MixUp) instead of the large models' (scale 0.1-2.0, MixUp):
 the screws in 640x480 views are 8-30 px, and a mosaic tile at scale 0.1 shrinks them below one
-stride. Input 480 px keeps them about 0.75x their native size.
+stride. Stage 1's 480 px keeps them at 0.75x their native size; stage 2's 640 px is the camera's
+width, so they keep their size, which matters for mAP75 (a 1-2 px edge error already drops IoU
+below 0.75).
 """
 
 from __future__ import annotations
@@ -18,29 +29,42 @@ import argparse
 from activescrew.detection.engine.config import AugmentConfig, TrainConfig
 from activescrew.detection.engine.trainer import train
 
+DATA = {"top": "data/sim-top", "mixed": "data/sim-mixed"}
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--stage", choices=["base", "ft640"], default="base",
+                        help="base: 480 px from random weights; ft640: fine-tune at 640 px from --init")
+    parser.add_argument("--views", choices=sorted(DATA), default="top", help="training views (stage ft640)")
+    parser.add_argument("--init", default="runs/nano-sim-top/best",
+                        help="checkpoint stage ft640 starts from (default: stage 1's best, epoch 36)")
     parser.add_argument("--epochs", type=int, default=24)
-    parser.add_argument("--out", default="runs/nano-sim-top")
+    parser.add_argument("--out", help="run folder (default runs/nano-sim-top or runs/ft640-VIEWS)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     args = parser.parse_args()
+    base = args.stage == "base"
+    if base and args.views != "top":
+        parser.error("stage base trains on top views; use --stage ft640 for --views mixed")
+    out = args.out or ("runs/nano-sim-top" if base else f"runs/ft640-{args.views}")
     cfg = TrainConfig(
-        data="data/sim-top",
+        data=DATA[args.views],
         val_data="data/sim-val-top",
         model="yolox-nano",
-        out=args.out,
+        weights=None if base else args.init,
+        out=out,
         epochs=args.epochs,
         batch_size=16,
-        img_size=480,
+        img_size=480 if base else 640,
+        multiscale_range=5 if base else 3,
         warmup_epochs=1,
-        no_aug_epochs=4,
-        eval_interval=4,
+        no_aug_epochs=4 if base else 6,
+        eval_interval=4 if base else 3,
         threads=args.threads,
         augment=AugmentConfig(mosaic_scale=(0.5, 1.5), enable_mixup=False, mixup_prob=0.0),
     )
-    train(cfg, resume=args.out if args.resume else None)
+    train(cfg, resume=out if args.resume else None)
 
 
 if __name__ == "__main__":

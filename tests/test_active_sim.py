@@ -54,3 +54,29 @@ def test_run_cli_writes_json_and_report(tmp_path):
         "post_detection.png",
     ):
         assert image in html and (tmp_path / "r" / image).stat().st_size > 1000
+
+
+def _experiment(tmp_path, *extra):
+    out = tmp_path / "table2.json"
+    code = main(["experiment", "active-vs-static", "--scenes", "2", "--seed", "10000", "--json", str(out), *extra])
+    assert code == 0
+    return json.loads(out.read_text())
+
+
+def test_experiment_with_truth_boxes_scores_both_rows_near_perfect(tmp_path):
+    doc = _experiment(tmp_path, "--truth-detector")
+    assert [s["seed"] for s in doc["scenes"]] == [10000, 10001]
+    for name in ("static", "active"):
+        assert doc[name]["mAP50"] > 0.95  # true boxes of every >= 30 % visible screw, the rest ignored
+        assert doc[name]["at_loop_conf"]["mAP50"] == doc[name]["mAP50"]
+
+
+def test_experiment_scores_the_network_at_the_eval_threshold(tmp_path):
+    doc = _experiment(tmp_path, "--conf", "0.5")
+    for name in ("static", "active"):
+        row, loop_row = doc[name], doc[name]["at_loop_conf"]
+        assert loop_row["conf"] == 0.5
+        assert 0.0 <= loop_row["mAP50"] <= 1.0
+        # the eval pass holds the loop's boxes plus lower-scored ones, so AP can only rise
+        assert row["mAP50"] >= loop_row["mAP50"] - 1e-9 and row["mAP75"] >= loop_row["mAP75"] - 1e-9
+    assert doc["active"]["mAP50"] > doc["active"]["at_loop_conf"]["mAP50"] or doc["active"]["mAP50"] == 1.0

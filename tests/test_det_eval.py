@@ -121,6 +121,11 @@ def test_cli_train_eval_detect(tmp_path) -> None:
                  "--val-fraction", "0.25"]) == 0
     m = _json.loads(out_json.read_text())
     assert {"mAP", "mAP50", "mAP75", "per_class"} <= set(m) and 0.0 <= m["mAP50"] <= 1.0
+    assert main(["eval", "--data", str(data), "--weights", str(run / "last"), "--input-size", "96",
+                 "--json", str(out_json), "--val-fraction", "0.25"]) == 0
+    assert 0.0 <= _json.loads(out_json.read_text())["mAP50"] <= 1.0
+    with pytest.raises(SystemExit):
+        main(["eval", "--data", str(data), "--weights", str(run / "last"), "--input-size", "70"])
     out = tmp_path / "det"
     assert main(["detect", "--weights", str(run / "last"), str(data / "images" / "0.png"), "--out", str(out),
                  "--json", "--conf", "0.0"]) == 0

@@ -62,3 +62,21 @@ def test_map_finds_the_screws_once_each(mapped):
     positions = np.array([s["position_base_m"] for s in doc["screws"]])
     gaps = np.linalg.norm(positions[:, None] - positions[None], axis=2) + np.eye(len(positions))
     assert gaps.min() > 0.005  # no duplicates left in the map
+
+
+def test_look_past_views_are_taken_where_cables_hide_a_surface(tmp_path):
+    out = tmp_path / "map.json"
+    # pack 10001: parts of its surfaces are hidden behind other parts in every planned view
+    code = main(["map", "--sim", "--seed", "10001", "--truth-detector", "--look-past-views", "2",
+                 "--json", str(out)])
+    assert code == 0
+    doc = json.loads(out.read_text())
+    assert 1 <= doc["cycle"]["look_past_views"] <= 2
+    assert doc["cycle"]["motion_s"]["look_past"] > 0
+    assert doc["truth"]["recall"] >= 0.9 and doc["truth"]["precision"] >= 0.9
+    assert sorted(s["order"] for s in doc["screws"]) == list(range(len(doc["screws"])))
+
+
+def test_negative_look_past_views_is_refused():
+    with pytest.raises(SystemExit, match="look-past-views"):
+        main(["map", "--sim", "--truth-detector", "--look-past-views", "-1"])

@@ -247,3 +247,20 @@ def test_arm_and_camera_interfaces(cell: SimCell) -> None:
     assert len(cell.screws) == len(cell.target_screws()) > 10
     classes = {s.class_name: s.class_id for s in cell.screws}
     assert classes.get("hex_screw", 0) == 0 and classes.get("hex_nut", 1) == 1
+
+
+def test_torchvision_imports_after_a_rendered_frame():
+    # Mesa's llvmpipe and triton both bundle LLVM: triton loaded after a render used to segfault
+    import subprocess
+    import sys
+
+    code = (
+        "from activescrew.sim import SimCell\n"
+        "with SimCell(3) as cell:\n"
+        "    cell.capture()\n"
+        "import torchvision\n"
+        "print('imported')\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "imported" in run.stdout

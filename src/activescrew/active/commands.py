@@ -64,6 +64,11 @@ def configure_experiment(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, default=20, help="held-out packs (20)")
     parser.add_argument("--seed", type=int, default=10_000, help="first pack seed (10000, outside training seeds)")
     parser.add_argument("--json", dest="json_out", help="write the JSON here")
+    parser.add_argument(
+        "--eval-conf", type=float, default=0.001,
+        help="score threshold of the detection pass that mAP is computed from (0.001, as `activescrew eval`); "
+             "the loop itself runs at --conf",
+    )
     _add_loop_options(parser)
 
 
@@ -226,6 +231,7 @@ def run_demo(args: argparse.Namespace) -> int:
 def run_experiment(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from activescrew.active.loop import as_detections
     from activescrew.active.simulation import coco_categories, coco_frame, coco_predictions, run_episode
     from activescrew.detection.evaluate import coco_map
     from activescrew.sim import SimCell
@@ -234,7 +240,11 @@ def run_experiment(args: argparse.Namespace) -> int:
     gt: dict[str, dict[str, Any]] = {
         k: {"images": [], "annotations": [], "categories": coco_categories()} for k in ("static", "active")
     }
+    # mAP needs the low-score tail of the PR curve: a second pass over the same frames at --eval-conf
+    # (COCO practice); the loop's own detections, cut at --conf, are scored too, for comparison
     preds: dict[str, list[dict[str, Any]]] = {"static": [], "active": []}
+    preds_loop: dict[str, list[dict[str, Any]]] = {"static": [], "active": []}
+    scorer = None if args.truth_detector else load_detector(args.weights, args.eval_conf)[0]
     label = ""
     for i in tqdm(range(args.scenes), desc="active-vs-static", unit="scene", file=sys.stderr):
         seed = args.seed + i
@@ -250,22 +260,31 @@ def run_experiment(args: argparse.Namespace) -> int:
                 **{key: ep.truth.get(key) for key in ("final_angle_error_deg", "target_position_error_mm", "matched")},
             }
         )
-        for name, truth, dets in (
-            ("static", ep.start_truth, ep.start_detections),
-            ("active", ep.final_truth, ep.final_detections),
+        start_frame = ep.result.iterations[0].frame if ep.result.iterations else None
+        for name, truth, dets, frame in (
+            ("static", ep.start_truth, ep.start_detections, start_frame),
+            ("active", ep.final_truth, ep.final_detections, ep.result.post_frame),
         ):
             if not truth:
                 continue
             image, annotations = coco_frame(i + 1, truth, k.width, k.height)
             gt[name]["images"].append(image)
             gt[name]["annotations"].extend(annotations)
-            preds[name].extend(coco_predictions(i + 1, dets))
+            preds_loop[name].extend(coco_predictions(i + 1, dets))
+            if scorer is None:
+                preds[name].extend(coco_predictions(i + 1, dets))
+            elif frame is not None:
+                preds[name].extend(coco_predictions(i + 1, as_detections(scorer.detect(frame.rgb))))
     out: dict[str, Any] = {"detector": label, "scenes": scenes}
     for name in ("static", "active"):
         for j, a in enumerate(gt[name]["annotations"]):
             a["id"] = j + 1
         metrics = coco_map(gt[name], preds[name])
-        out[name] = {"mAP50": metrics["mAP50"], "mAP75": metrics["mAP75"], "mAP": metrics["mAP"]}
+        at_loop = coco_map(gt[name], preds_loop[name])
+        out[name] = {
+            "mAP50": metrics["mAP50"], "mAP75": metrics["mAP75"], "mAP": metrics["mAP"],
+            "at_loop_conf": {"conf": args.conf, "mAP50": at_loop["mAP50"], "mAP75": at_loop["mAP75"]},
+        }
     angles = [s["final_angle_error_deg"] for s in scenes if s["final_angle_error_deg"] is not None]
     positions = [s["target_position_error_mm"] for s in scenes if s["target_position_error_mm"] is not None]
     out["median_final_angle_error_deg"] = float(np.median(angles)) if angles else None
@@ -274,10 +293,16 @@ def run_experiment(args: argparse.Namespace) -> int:
     print(
         f"active vs static on {args.scenes} held-out packs (seeds {args.seed}..{args.seed + args.scenes - 1}), {label}"
     )
-    print("| method | mAP50 (%) | mAP75 (%) |")
-    print("|---|---|---|")
-    print(f"| Normal (start pose) | {100 * out['static']['mAP50']:.2f} | {100 * out['static']['mAP75']:.2f} |")
-    print(f"| With self-calibration | {100 * out['active']['mAP50']:.2f} | {100 * out['active']['mAP75']:.2f} |")
+    if scorer is not None:
+        print(f"mAP from detections at score >= {args.eval_conf}; the loop's own detections are cut at {args.conf}")
+    print("| method | mAP50 (%) | mAP75 (%) | loop's detections: mAP50 / mAP75 (%) |")
+    print("|---|---|---|---|")
+    for name, title in (("static", "Normal (start pose)"), ("active", "With self-calibration")):
+        row, loop_row = out[name], out[name]["at_loop_conf"]
+        print(
+            f"| {title} | {100 * row['mAP50']:.2f} | {100 * row['mAP75']:.2f} "
+            f"| {100 * loop_row['mAP50']:.2f} / {100 * loop_row['mAP75']:.2f} |"
+        )
     print(
         f"median iterations {out['median_iterations']}, "
         f"median final angle error {out['median_final_angle_error_deg']} deg, "

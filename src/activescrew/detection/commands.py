@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -84,6 +85,8 @@ def run_train(args: argparse.Namespace) -> int:
             given["channel_order"] = "bgr"  # the official COCO weights were trained on BGR input
         cfg = TrainConfig(**given)
     metrics = train(cfg, resume=args.resume, progress=not args.no_progress)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return 0  # under torchrun only the first process reports
     if metrics:
         from activescrew.detection.evaluate import format_table
 
@@ -106,6 +109,19 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
     p("--conf", type=float, default=0.001, help="score threshold for mAP (default 0.001)")
     p("--nms", type=float, default=0.65, help="NMS IoU (default 0.65)")
     p("--operating-conf", type=float, default=0.5, help="score threshold for precision/recall (default 0.5)")
+    p("--input-size", type=_input_side, default=None, metavar="PX",
+      help="square network input, px, multiple of 32 (default: the checkpoint's training size)")
+
+
+def _input_side(text: str) -> int:
+    """A square network input side, px: a positive multiple of 32."""
+    try:
+        side = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number of px, got {text!r}") from None
+    if side <= 0 or side % 32:
+        raise argparse.ArgumentTypeError(f"must be a positive multiple of 32 px, got {side}")
+    return side
 
 
 def run_eval(args: argparse.Namespace) -> int:
@@ -113,7 +129,8 @@ def run_eval(args: argparse.Namespace) -> int:
     from activescrew.detection.detector import Detector
     from activescrew.detection.evaluate import coco_map, format_table
 
-    det = Detector.from_checkpoint(args.weights, conf_threshold=args.conf, nms_iou=args.nms)
+    size = {} if args.input_size is None else {"input_size": (args.input_size, args.input_size)}
+    det = Detector.from_checkpoint(args.weights, conf_threshold=args.conf, nms_iou=args.nms, **size)
     data = load_dataset(args.data, args.format, args.skip_bad, class_names=det.class_names,
                         val_fraction=args.val_fraction, seed=args.seed)
     samples = {"val": data.val, "train": data.train, "all": data.train + data.val}[args.split]

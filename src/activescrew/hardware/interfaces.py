@@ -111,7 +111,13 @@ class Arm(abc.ABC):
 
     @abc.abstractmethod
     def move_to(self, T_base_tcp: NDArray[np.float64]) -> MoveResult:
-        """Move the TCP to a pose; raises ArmError subclasses (or UnsafeMotion) instead of moving unsafely."""
+        """Move the TCP toward a pose (base frame); raises ArmError subclasses (or UnsafeMotion) instead of
+        moving unsafely.
+
+        An implementation may stop short after one safety-capped step (the simulator does; the UR adapter
+        runs all capped segments in one call): then ``MoveResult.clamped`` is True and the caller repeats
+        the call until it is False. Callers must not assume arrival from one call.
+        """
 
     @abc.abstractmethod
     def stop(self) -> None:

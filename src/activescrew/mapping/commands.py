@@ -25,6 +25,9 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="simulated pack (0)")
     parser.add_argument("--no-revisit", action="store_true", help="do not revisit screws seen only obliquely")
+    parser.add_argument("--look-past-views", type=int, default=0, metavar="N",
+                        help="after the scan, at most N views past cables and busbars at surface parts no view "
+                             "has seen (default 0 = off; see docs/mapping.md for what it gains and costs)")
     parser.add_argument("--json", dest="json_out", help="write map.json here")
     parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder")
 
@@ -84,7 +87,9 @@ def _summary(result: Any, truth: dict[str, Any] | None, label: str) -> None:
 def run_map(args: argparse.Namespace) -> int:
     from activescrew.mapping.scan import MapConfig
 
-    config = MapConfig(revisit=not args.no_revisit)
+    if args.look_past_views < 0:
+        raise SystemExit(f"--look-past-views must be >= 0, got {args.look_past_views}")
+    config = MapConfig(revisit=not args.no_revisit, look_past_views=args.look_past_views)
     if args.sim:
         return _run_sim(args, config)
     return _run_real(args, config)

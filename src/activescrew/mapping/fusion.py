@@ -59,7 +59,7 @@ class Observation:
     T_base_camera: FloatArray  # camera pose of that capture
     plane_inliers: int = 0  # inliers of the local background plane
     truncated: bool = False  # the box touches the image border
-    source: str = "scan"  # "scan", "align" (active-loop views) or "revisit"
+    source: str = "scan"  # "scan", "align" (active-loop views), "revisit" or "look_past"
     box_xyxy: FloatArray | None = None  # [4] the detection's box, px (edge coordinates)
     intrinsics: Intrinsics | None = None  # of the view, to project other estimates into the box
 

@@ -51,10 +51,11 @@ def draw_map(
     if truth_positions_m is not None and len(truth_positions_m):
         t = 1000 * np.asarray(truth_positions_m)
         ax.scatter(t[:, 0], t[:, 1], t[:, 2], s=30, facecolors="none", edgecolors="tab:green", label="truth")
-    views = [np.array(v["T_ref_camera"])[:3, 3] * 1000 for v in result.views if v["phase"] == "scan"]
-    if views:
-        v = np.array(views)
-        ax.scatter(v[:, 0], v[:, 1], v[:, 2], s=12, marker="^", c="tab:gray", label="scan views")
+    for phase, colour, label in (("scan", "tab:gray", "scan views"), ("look_past", "tab:purple", "look-past views")):
+        views = [np.array(v["T_ref_camera"])[:3, 3] * 1000 for v in result.views if v["phase"] == phase]
+        if views:
+            v = np.array(views)
+            ax.scatter(v[:, 0], v[:, 1], v[:, 2], s=12, marker="^", c=colour, label=label)
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
     ax.set_zlabel("z (mm)")

@@ -270,7 +270,7 @@ def _second_looks(
             if T0[2, 3] < floor_z + cfg.min_camera_height_m:
                 continue
             for b, T_ref_base in enumerate(bases):
-                T = _reachable_roll(T0, T_ref_base, cfg, reachable)
+                T = reachable_roll(T0, T_ref_base, cfg, reachable)
                 if T is not None:
                     options.append((T, b, {j for j, tj in enumerate(tiles) if _sees(T, tj, k, cfg)}))
                     break
@@ -298,7 +298,7 @@ def _second_looks(
     return out
 
 
-def _reachable_roll(
+def reachable_roll(
     T0: FloatArray, T_ref_base: FloatArray, cfg: ScanConfig, reachable: Reachable
 ) -> FloatArray | None:
     """The first of ``cfg.rolls_deg`` that makes view T0 reachable from this base position, or None."""
@@ -375,7 +375,7 @@ def plan_scan(
         if T0[2, 3] < floor_z + cfg.min_camera_height_m:
             continue
         for b, T_ref_base in enumerate(bases):
-            T = _reachable_roll(T0, T_ref_base, cfg, reachable)
+            T = reachable_roll(T0, T_ref_base, cfg, reachable)
             if T is not None:
                 seen = {i for i, t in enumerate(tiles) if _sees(T, t, intrinsics, cfg)}
                 if seen:

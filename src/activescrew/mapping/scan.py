@@ -32,6 +32,7 @@ from activescrew.geometry.transforms import (
 )
 from activescrew.hardware.interfaces import Arm, ArmError, Camera, FrameError, MoveResult, RGBDFrame
 from activescrew.hardware.safety import SafetyLimits, UnsafeMotion, check_standoff
+from activescrew.mapping.coverage import CoverageConfig, next_look_past_view, sample_surfaces, update_coverage
 from activescrew.mapping.fusion import FusedScrew, FusionConfig, Observation, ViewRecord, fuse
 from activescrew.mapping.order import cost_matrix, path_cost, plan_order
 from activescrew.mapping.plan import Reachable, ScanConfig, ScanPlan, ik_reachability
@@ -41,7 +42,7 @@ from activescrew.sim import ur10e
 FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
-PHASES = ("scan", "align", "revisit")
+PHASES = ("scan", "align", "revisit", "look_past")
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,8 @@ class MapConfig:
     cluster_angle_deg: float = 10.0  # ...when their axes agree within this, deg
     attempted_radius_m: float = 0.015  # a screw this close to an earlier alignment target is not retried, m
     revisit: bool = True  # revisit screws seen only obliquely after the scan
+    look_past_views: int = 0  # >0: at most this many views past occluders at surface parts still hidden
+    coverage: CoverageConfig = field(default_factory=CoverageConfig)  # what counts as hidden; look-past views
     max_alignments: int = 300  # active-loop runs at most (scan and revisits together)
     border_px: float = 2.0  # boxes this close to the image border are truncated (weighted down), px
     box_centre_height: float = 0.5  # the box centre images the axis at this fraction of the head, -
@@ -65,8 +68,10 @@ class MapConfig:
     turn_cost_m_per_rad: float = 0.2  # unscrewing order: cost of an approach-direction change, m/rad
 
     def __post_init__(self) -> None:
-        if self.cluster_radius_m < 0 or self.max_alignments < 0 or self.depth_stride < 1:
-            raise ValueError("MapConfig: cluster_radius_m, max_alignments must be >= 0 and depth_stride >= 1")
+        if self.cluster_radius_m < 0 or self.max_alignments < 0 or self.look_past_views < 0 or self.depth_stride < 1:
+            raise ValueError(
+                "MapConfig: cluster_radius_m, max_alignments, look_past_views must be >= 0 and depth_stride >= 1"
+            )
 
 
 def oblique_top_centre(fit: Any, box: Any, intrinsics: Any, centre_height: float) -> FloatArray:
@@ -164,6 +169,7 @@ class MapResult:
     perception_ms: dict[str, float]  # capture, detect, localise (fits), fusion, planning, ms in total
     skipped_viewpoints: list[str]  # viewpoints not visited and why
     flagged_for_revisit: int  # screws that were seen only obliquely after the scan
+    look_past_views: int  # views taken past occluders after the scan and revisits
     unresolved: list[int]  # map ids still without an aligned view
     tool_path_m: float  # length of the unscrewing path, m
     tool_path_cost: float  # its cost including approach changes, m-equivalent
@@ -187,6 +193,7 @@ class MapResult:
             "active_loops": len(self.loops),
             "converged_loops": sum(r["outcome"] == "converged" for r in self.loops),
             "flagged_for_revisit": self.flagged_for_revisit,
+            "look_past_views": self.look_past_views,
             "unresolved": len(self.unresolved),
             "tool_path_m": round(self.tool_path_m, 4),
         }
@@ -290,6 +297,7 @@ class PackMapper:
                 if self._was_attempted(s.position_base_m):
                     continue
                 self._align(s, "revisit")
+        look_past = self._look_past() if cfg.look_past_views > 0 else 0
         screws = self._fuse()
         t0 = time.perf_counter()
         here = transform_points(self.T_ref_base, self.meter.tcp_pose()[:3, 3])
@@ -313,12 +321,63 @@ class PackMapper:
             perception_ms=dict(self.perception_ms),
             skipped_viewpoints=skipped,
             flagged_for_revisit=len(flagged),
+            look_past_views=look_past,
             unresolved=[i for i, s in enumerate(screws) if s.needs_revisit],
             tool_path_m=length,
             tool_path_cost=path_cost(order, cost) if len(screws) else 0.0,
         )
 
     # --- steps -------------------------------------------------------------------------------
+    def _look_past(self) -> int:
+        """Views past occluders at the surface parts no capture has seen yet; returns how many were taken.
+
+        Each view is chosen from the depth captured so far (``coverage.next_look_past_view``); its new
+        screws get the active loop like those of a scan view.
+        """
+        cfg = self.config
+        if not self.view_records:
+            return 0
+        t0 = time.perf_counter()
+        samples = sample_surfaces(self.plan.tiles, cfg.coverage.spacing_m)
+        update_coverage(samples, self.view_records, cfg.coverage)
+        done = len(self.view_records)
+        corners = np.vstack([t.corners() for t in self.plan.tiles]) if self.plan.tiles else np.zeros((1, 3))
+        floor_z = float(corners[:, 2].min()) + cfg.scan.min_camera_height_m
+        intrinsics = self.view_records[0].intrinsics
+        tried: list[FloatArray] = []
+        taken = 0
+        self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
+        while taken < cfg.look_past_views:
+            t0 = time.perf_counter()
+            choice = next_look_past_view(
+                samples, self.plan.tiles, self.view_records, intrinsics, self.reachable, cfg.coverage,
+                cfg.scan, self.T_ref_base, floor_z, exclude=tried,
+            )
+            self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
+            if choice is None:
+                break
+            T_ref_camera, gain = choice
+            tried.append(T_ref_camera)
+            self.meter.phase = "look_past"
+            error = self._move_camera(invert(self.T_ref_base) @ T_ref_camera)
+            if error:
+                self.progress(f"look-past view skipped: {error}")
+                continue
+            view_id = self._capture_view("look_past")
+            if view_id is None:
+                continue
+            taken += 1
+            self.progress(
+                f"look-past view {taken}: {self.views[-1]['detections']} detections "
+                f"(predicted {gain * cfg.coverage.spacing_m ** 2 * 1e4:.0f} cm^2 of hidden surface)"
+            )
+            self._align_pending(view_id)
+            t0 = time.perf_counter()
+            update_coverage(samples, self.view_records[done:], cfg.coverage)
+            done = len(self.view_records)
+            self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
+        return taken
+
     def _go_to_base(self, index: int) -> bool:
         if self.change_base is None or not self.change_base(index, self.plan.base_positions[index]):
             return False
@@ -508,9 +567,9 @@ class PackMapper:
             ]
             centre = np.mean([s.position_base_m for s in cluster], axis=0)
             target = min(cluster, key=lambda s: float(np.linalg.norm(s.position_base_m - centre)))
-            self.meter.phase = "align"
+            previous, self.meter.phase = self.meter.phase, "align"
             self._align(target, "align")
-            self.meter.phase = "scan"
+            self.meter.phase = previous
 
     def _align(self, screw: FusedScrew, phase: str) -> LoopResult | None:
         """Pre-aligned move over the screw, then the active loop targeted at it; adds its post-detection."""

@@ -8,6 +8,9 @@ OpenCV optical frame (+z forward, +y down) and the MuJoCo camera inside it is tu
 from __future__ import annotations
 
 import ctypes.util
+import importlib
+import importlib.util
+import logging
 import math
 import os
 from dataclasses import dataclass, replace
@@ -37,15 +40,33 @@ from activescrew.sim.pack import METALS, PackBuilder, PackScene, ScrewSpec, gene
 FloatArray = NDArray[np.float64]
 
 _ZNEAR_M = 0.01
+log = logging.getLogger(__name__)
+
 _ZFAR_M = 10.0
 _EXTENT = 2.0
 _HIDDEN_GROUP = 4  # arm and camera housing: collision only, never in the camera image
+
+
+def _preload_triton() -> None:
+    """Load triton (a torch dependency) before any GL context, if it is installed.
+
+    Mesa's software GL (llvmpipe) and triton each bundle LLVM; when triton's library is loaded
+    after a frame was rendered, as ``import torchvision`` does, the process segfaults. Loaded
+    first, both work. Costs about 0.15 s; nothing happens without triton.
+    """
+    if importlib.util.find_spec("triton") is None:
+        return
+    try:
+        importlib.import_module("triton")
+    except Exception as exc:  # a broken triton must not stop the simulator
+        log.debug("triton preload failed: %s", exc)
 
 
 def import_mujoco() -> Any:
     """Import mujoco with a headless GL backend: EGL where its library exists, else OSMesa."""
     if "MUJOCO_GL" not in os.environ:
         os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "osmesa"
+    _preload_triton()
     import mujoco
 
     return mujoco

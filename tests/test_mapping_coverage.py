@@ -1,0 +1,116 @@
+"""Coverage from captured depth and look-past views, on a ray-cast scene: a plate bridging a surface."""
+
+import numpy as np
+import pytest
+
+from activescrew.geometry.camera import Intrinsics
+from activescrew.geometry.transforms import look_along
+from activescrew.mapping.coverage import (
+    CoverageConfig,
+    next_look_past_view,
+    occluder_cloud,
+    predicted_visible,
+    sample_surfaces,
+    update_coverage,
+)
+from activescrew.mapping.fusion import ViewRecord
+from activescrew.mapping.plan import SurfacePatch
+
+K = Intrinsics.d435(640, 480)
+UP = np.array([0.0, 0.0, 1.0])
+SURFACE = SurfacePatch("cover", np.zeros(3), UP, np.array([1.0, 0.0, 0.0]), (0.12, 0.12))
+PLATE_Z, PLATE_HALF_X = 0.05, 0.03  # a busbar-like plate 5 cm above the surface, 6 cm wide, along y
+STRIDE = 4
+
+
+def render_depth(T_base_camera: np.ndarray) -> np.ndarray:
+    """Ray-cast depth (camera z, m) of the surface z = 0 and the plate |x| < 3 cm at z = 5 cm."""
+    v, u = np.mgrid[0 : K.height : STRIDE, 0 : K.width : STRIDE]
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, dtype=float)], axis=-1)
+    R, o = T_base_camera[:3, :3], T_base_camera[:3, 3]
+    d = rays @ R.T  # [h, w, 3] ray directions in the base frame, camera z = 1
+    depth = np.zeros(u.shape)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_plate = (PLATE_Z - o[2]) / d[..., 2]
+        x_plate = o[0] + t_plate * d[..., 0]
+        t_ground = -o[2] / d[..., 2]
+    on_plate = (t_plate > 0) & (np.abs(x_plate) < PLATE_HALF_X)
+    depth[:] = np.where(on_plate, t_plate, t_ground)
+    return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0)
+
+
+def capture(view_id: int, T: np.ndarray) -> ViewRecord:
+    return ViewRecord(view_id, T, K, render_depth(T), STRIDE)
+
+
+def under_plate(samples) -> np.ndarray:
+    return np.abs(samples.points_m[:, 0]) < PLATE_HALF_X - 0.005
+
+
+def test_samples_cover_the_tile_on_a_grid():
+    s = sample_surfaces([SURFACE], 0.01)
+    assert len(s.points_m) == 24 * 24
+    assert np.allclose(s.points_m[:, 2], 0.0)
+    assert np.abs(s.points_m[:, :2]).max() < 0.12
+    assert not s.observed.any() and not s.hidden.any()
+
+
+def test_a_view_from_above_leaves_the_surface_under_the_plate_hidden():
+    cfg = CoverageConfig()
+    s = sample_surfaces([SURFACE], 0.01)
+    update_coverage(s, [capture(0, look_along(UP, np.zeros(3), 0.40))], cfg)
+    under = under_plate(s)
+    assert s.hidden[under].all()
+    assert s.observed[np.abs(s.points_m[:, 0]) > PLATE_HALF_X + 0.01].all()
+    assert not s.hidden[~under & (np.abs(s.points_m[:, 0]) > PLATE_HALF_X + 0.01)].any()
+
+
+def test_predicted_visibility_sees_past_the_plate_only_from_the_side():
+    cfg = CoverageConfig()
+    s = sample_surfaces([SURFACE], 0.01)
+    views = [capture(0, look_along(UP, np.zeros(3), 0.40))]
+    cloud = occluder_cloud(views, cfg.cloud_voxel_m)
+    under = under_plate(s) & (np.abs(s.points_m[:, 1]) < 0.08)
+    pts, nrm = s.points_m[under], s.normals[under]
+    from_above = predicted_visible(look_along(UP, np.zeros(3), 0.38), K, pts, nrm, cloud, cfg)
+    tilted = np.array([np.sin(np.radians(50)), 0.0, np.cos(np.radians(50))])
+    from_side = predicted_visible(look_along(tilted, np.zeros(3), 0.38), K, pts, nrm, cloud, cfg)
+    assert from_above.mean() < 0.05
+    assert from_side.mean() > 0.3
+
+
+def test_the_chosen_look_past_view_reveals_hidden_surface():
+    cfg = CoverageConfig()
+    s = sample_surfaces([SURFACE], 0.01)
+    views = [capture(0, look_along(UP, np.zeros(3), 0.40))]
+    update_coverage(s, views, cfg)
+    hidden_before = int(s.hidden.sum())
+    choice = next_look_past_view(s, [SURFACE], views, K, lambda T: True, cfg)
+    assert choice is not None
+    T, gain = choice
+    tilt = np.degrees(np.arccos(-T[2, 2]))
+    assert 20 < tilt < 55  # from the side, not from above again
+    views.append(capture(1, T))
+    update_coverage(s, views[1:], cfg)
+    revealed = hidden_before - int(s.hidden.sum())
+    assert revealed >= cfg.min_gain_samples
+    assert revealed >= 0.5 * gain  # the prediction is roughly what the new capture saw
+
+
+def test_no_look_past_view_when_none_is_reachable_or_nothing_is_hidden():
+    cfg = CoverageConfig()
+    s = sample_surfaces([SURFACE], 0.01)
+    views = [capture(0, look_along(UP, np.zeros(3), 0.40))]
+    update_coverage(s, views, cfg)
+    assert next_look_past_view(s, [SURFACE], views, K, lambda T: False, cfg) is None
+    first = next_look_past_view(s, [SURFACE], views, K, lambda T: True, cfg)
+    assert first is not None
+    again = next_look_past_view(s, [SURFACE], views, K, lambda T: True, cfg, exclude=[first[0]])
+    assert again is None or np.linalg.norm(again[0][:3, 3] - first[0][:3, 3]) > 0.02
+    s.observed[:] = True
+    assert next_look_past_view(s, [SURFACE], views, K, lambda T: True, cfg) is None
+
+
+def test_bad_coverage_config_is_refused():
+    with pytest.raises(ValueError, match="spacing_m"):
+        CoverageConfig(spacing_m=0.0)
