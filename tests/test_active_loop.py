@@ -143,3 +143,35 @@ def test_no_command_outside_the_safety_limits(tilt, view, standoff, seed):
             assert np.linalg.norm(T[:3, 3] - previous[:3, 3]) <= limits.max_step_translation_m + 1e-9
             assert rotation_angle(previous, T) <= limits.max_step_rotation_rad + 1e-9
         previous = T
+
+
+class GhostBoxDetector(SceneDetector):
+    """The scene's boxes plus, first, a 3 x 3 px box on the nearest screw's centre that cannot be segmented."""
+
+    def detect(self, rgb):
+        from activescrew.active.records import Detections2D
+
+        real = super().detect(rgb)
+        k = FakeCamera(self.scene, self.arm).intrinsics
+        T_camera_base = np.linalg.inv(self.arm.camera_pose())
+        depths = [(T_camera_base[:3, :3] @ c + T_camera_base[:3, 3])[2] for c in self.scene.screws]
+        c = self.scene.screws[int(np.argmin(depths))] + self.scene.height_m * self.scene.normal
+        p = T_camera_base[:3, :3] @ c + T_camera_base[:3, 3]
+        u, v = k.fx * p[0] / p[2] + k.cx + 0.5, k.fy * p[1] / p[2] + k.cy + 0.5
+        ghost = np.array([[u - 1.5, v - 1.5, u + 1.5, v + 1.5]], np.float32)
+        return Detections2D(
+            np.vstack([ghost, real.boxes_xyxy]).astype(np.float32),
+            np.concatenate([[0.99], real.scores]).astype(np.float32),
+            np.concatenate([[0], real.labels]).astype(np.int64),
+            [real.class_names[0] if real.class_names else "hex_screw", *real.class_names],
+        )
+
+
+def test_a_box_that_cannot_be_segmented_falls_back_to_the_next_nearest():
+    scene, arm = oblique_setup(0.0, 35.0)
+    result = run_loop(scene, arm, detector=GhostBoxDetector(scene, arm))
+    assert result.outcome == "converged", result.message
+    assert all(it.target_index != 0 for it in result.iterations)  # never the ghost
+    scene, arm = oblique_setup(0.0, 35.0)
+    strict = run_loop(scene, arm, detector=GhostBoxDetector(scene, arm), config=ActiveLoopConfig(target_fallbacks=0))
+    assert strict.outcome == "segmentation_failed"

@@ -169,8 +169,19 @@ class ActiveScrewDetector:
 
         t0 = time.perf_counter()
         target = self._choose_target(frame, T_base_camera, detections, previous_target)
+        candidates = [target, *(i for i in self._nearest_order(frame, detections) if i != target)]
+        for attempt, candidate in enumerate(candidates):
+            try:
+                fit = self._fit_target(frame, detections.boxes_xyxy[candidate], index)
+            except _Abort as exc:
+                # a box Otsu cannot split is rarely a screw: the next-nearest box is the better target
+                if exc.outcome != "segmentation_failed" or attempt >= min(cfg.target_fallbacks, len(candidates) - 1):
+                    raise
+                log.info("box %d not segmented (%s); trying box %d", candidate, exc.message, candidates[attempt + 1])
+                continue
+            target = candidate
+            break
         record.target_index = target
-        fit = self._fit_target(frame, detections.boxes_xyxy[target], index)
         record.margin_px = fit[1]
         screw_fit = fit[0]
         record.segmentation = screw_fit.segmentation
@@ -199,11 +210,9 @@ class ActiveScrewDetector:
         move that brings another screw closer does not switch targets.
         """
         k = frame.intrinsics
-        depths = np.array([box_depth_m(frame.depth_m, b, self.config.min_depth_m) for b in detections.boxes_xyxy])
         centres = np.array(
             [[(b[0] + b[2]) / 2 - 0.5 - k.cx, (b[1] + b[3]) / 2 - 0.5 - k.cy] for b in detections.boxes_xyxy]
         )
-        centre_dist = np.hypot(centres[:, 0], centres[:, 1])
         if previous_target is not None:
             # track in the image: the box nearest to where the previous estimate projects
             p = transform_points(invert(T_base_camera), previous_target)
@@ -215,11 +224,18 @@ class ActiveScrewDetector:
                 best = int(np.argmin(dist))
                 if dist[best] < max(float(size[best]), _TRACK_RADIUS_PX):
                     return best
-        if not np.isfinite(depths).any():
-            return int(np.argmin(centre_dist))
+        return self._nearest_order(frame, detections)[0]
+
+    def _nearest_order(self, frame: RGBDFrame, detections: Detections2D) -> list[int]:
+        """Box indices nearest-screw first (camera-frame depth in 1 cm buckets, then distance to the centre)."""
+        k = frame.intrinsics
+        boxes = detections.boxes_xyxy
+        depths = np.array([box_depth_m(frame.depth_m, b, self.config.min_depth_m) for b in boxes])
+        du = (boxes[:, 0] + boxes[:, 2]) / 2 - 0.5 - k.cx
+        dv = (boxes[:, 1] + boxes[:, 3]) / 2 - 0.5 - k.cy
+        centre_dist = np.hypot(du, dv)
         tie_bucket = np.floor(np.where(np.isfinite(depths), depths, 1e9) / _DEPTH_TIE_M)
-        order = np.lexsort((centre_dist, tie_bucket))
-        return int(order[0])
+        return [int(i) for i in np.lexsort((centre_dist, tie_bucket))]
 
     def _fit_target(self, frame: RGBDFrame, box: NDArray[np.float32], index: int) -> tuple[ScrewFit, int]:
         cfg = self.config
