@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -24,3 +26,16 @@ def shared_data_dir() -> Path:
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     return shared_data_dir()
+
+
+def netns_problem() -> str | None:
+    """Why a loopback-only network namespace (``unshare -n``) cannot be made here; None when it can."""
+    for tool in ("unshare", "ip"):
+        if shutil.which(tool) is None:
+            return f"`{tool}` not found: cannot make a loopback-only network namespace"
+    probe = subprocess.run(
+        ["unshare", "-n", "sh", "-c", "ip link set lo up"], capture_output=True, text=True, timeout=20
+    )
+    if probe.returncode != 0:
+        return f"cannot make a network namespace (unshare -n; needs root): {probe.stderr.strip()}"
+    return None

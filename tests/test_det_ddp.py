@@ -2,30 +2,18 @@
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-from tests.conftest import REPO
+from tests.conftest import REPO, netns_problem
 from tests.test_det_train import make_squares
 
 
-def _namespace_problem() -> str | None:
-    for tool in ("unshare", "ip"):
-        if shutil.which(tool) is None:
-            return f"`{tool}` not found: cannot make a loopback-only network namespace"
-    probe = subprocess.run(["unshare", "-n", "sh", "-c", "ip link set lo up"], capture_output=True, text=True,
-                           timeout=20)
-    if probe.returncode != 0:
-        return f"cannot make a network namespace (unshare -n; needs root): {probe.stderr.strip()}"
-    return None
-
-
 def test_two_process_ddp_training_on_cpu(tmp_path):
-    problem = _namespace_problem()
+    problem = netns_problem()
     if problem:
         pytest.skip(problem)
     data = make_squares(tmp_path / "data", n=8, size=64)

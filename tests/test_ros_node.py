@@ -11,7 +11,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.conftest import REPO
+from tests.conftest import REPO, netns_problem
 
 RUNNER = REPO / "tests" / "ros_netns_runner.py"
 SCREW_KEYS = {"class", "score", "box_xyxy", "position_camera_m", "axis_camera"}
@@ -28,25 +27,12 @@ POSITION_TOL_M = 0.002  # the loop's localisation tolerance
 AXIS_TOL_DEG = 2.0
 
 
-def _namespace_problem() -> str | None:
-    """Why a loopback-only network namespace cannot be made here (None when it can)."""
-    for tool in ("unshare", "ip"):
-        if shutil.which(tool) is None:
-            return f"`{tool}` not found: cannot make a network namespace for DDS"
-    probe = subprocess.run(
-        ["unshare", "-n", "sh", "-c", "ip link set lo up"], capture_output=True, text=True, timeout=20
-    )
-    if probe.returncode != 0:
-        return f"cannot make a network namespace (unshare -n; needs root): {probe.stderr.strip()}"
-    return None
-
-
 def _run_in_namespace(out: Path, *args: str) -> dict[str, Any]:
     """Run the runner in a fresh loopback-only network namespace (skips when one cannot be made)."""
     pytest.importorskip(
         "rclpy", exc_type=ImportError, reason="rclpy is not importable: install the ros extra (pip install -e '.[ros]')"
     )
-    problem = _namespace_problem()
+    problem = netns_problem()
     if problem:
         pytest.skip(problem)
     proc = subprocess.run(

@@ -245,11 +245,13 @@ def run_experiment(args: argparse.Namespace) -> int:
     preds: dict[str, list[dict[str, Any]]] = {"static": [], "active": []}
     preds_loop: dict[str, list[dict[str, Any]]] = {"static": [], "active": []}
     scorer = None if args.truth_detector else load_detector(args.weights, args.eval_conf)[0]
+    # the network is loaded once; the truth double belongs to each scene's cell
+    network = None if args.truth_detector else load_detector(args.weights, args.conf)
     label = ""
     for i in tqdm(range(args.scenes), desc="active-vs-static", unit="scene", file=sys.stderr):
         seed = args.seed + i
         with SimCell(seed) as cell:
-            detector, label = _sim_detector(args, cell)
+            detector, label = network or _sim_detector(args, cell)
             ep = run_episode(cell, detector, seed, _loop_config(args), start="oblique")
             k = cell.intrinsics
         scenes.append(

@@ -188,31 +188,32 @@ def look_past_candidates(
     (reference frame, roll free) looking at it from the side."""
     hidden = samples.hidden
     out: list[tuple[FloatArray, list[FloatArray]]] = []
-    regions: dict[tuple[int, int, int], list[int]] = {}
-    for n in np.flatnonzero(hidden):
-        t = tiles[int(samples.tile[n])]
-        d = samples.points_m[n] - t.centre_m
-        key = (
-            int(samples.tile[n]),
-            math.floor(float(d @ t.x_axis) / cfg.region_m),
-            math.floor(float(d @ np.cross(t.normal, t.x_axis)) / cfg.region_m),
-        )
-        regions.setdefault(key, []).append(int(n))
-    for (i, _, _), members in sorted(regions.items()):
-        if len(members) < cfg.min_gain_samples:
-            continue
-        t = tiles[i]
-        centre = samples.points_m[members].mean(axis=0)
-        e1 = np.cross(t.normal, t.x_axis)
-        poses = []
-        for tilt in cfg.tilts_deg:
-            a = math.radians(tilt)
-            for j in range(cfg.azimuths):
-                phi = 2 * math.pi * j / cfg.azimuths
-                d = math.cos(a) * t.normal + math.sin(a) * (math.cos(phi) * t.x_axis + math.sin(phi) * e1)
-                poses.append(look_along(d, centre, cfg.standoff_m))
-        out.append((centre, poses))
+    for i in np.unique(samples.tile[hidden]):
+        t = tiles[int(i)]
+        idx = np.flatnonzero(hidden & (samples.tile == i))
+        d = samples.points_m[idx] - t.centre_m  # [n, 3]
+        cells = np.floor(np.column_stack([d @ t.x_axis, d @ np.cross(t.normal, t.x_axis)]) / cfg.region_m)
+        _, region = np.unique(cells, axis=0, return_inverse=True)
+        region = region.reshape(-1)
+        for r in range(int(region.max()) + 1):
+            members = idx[region == r]
+            if len(members) >= cfg.min_gain_samples:
+                centre = samples.points_m[members].mean(axis=0)
+                out.append((centre, _side_views(t, centre, cfg)))
     return out
+
+
+def _side_views(t: SurfacePatch, centre: FloatArray, cfg: CoverageConfig) -> list[FloatArray]:
+    """Camera poses looking at ``centre`` on tile t from ``cfg.tilts_deg`` off its normal, ``cfg.azimuths`` around."""
+    e1 = np.cross(t.normal, t.x_axis)
+    poses = []
+    for tilt in cfg.tilts_deg:
+        a = math.radians(tilt)
+        for j in range(cfg.azimuths):
+            phi = 2 * math.pi * j / cfg.azimuths
+            d = math.cos(a) * t.normal + math.sin(a) * (math.cos(phi) * t.x_axis + math.sin(phi) * e1)
+            poses.append(look_along(d, centre, cfg.standoff_m))
+    return poses
 
 
 def next_look_past_view(

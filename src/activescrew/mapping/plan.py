@@ -170,6 +170,11 @@ class ScanPlan:
 Reachable = Callable[[FloatArray], bool]
 
 
+def lowest_z_m(tiles: Sequence[SurfacePatch]) -> float:
+    """Height of the lowest tile corner (reference frame, m); 0 without tiles."""
+    return min(float(t.corners()[:, 2].min()) for t in tiles) if tiles else 0.0
+
+
 def ik_reachability(T_tcp_camera: ArrayLike, limits: SafetyLimits | None = None) -> Reachable:
     """True for camera poses (base frame) with a UR10e IK solution and the TCP inside the safety limits."""
     from activescrew.sim import ur10e  # pure numpy kinematics, shared with the hardware adapter
@@ -370,7 +375,7 @@ def plan_scan(
         )
     # (pose, kind, base, covered tile indices) for every reachable candidate
     options: list[tuple[FloatArray, str, int, set[int]]] = []
-    floor_z = min(float(t.corners()[:, 2].min()) for t in tiles) if tiles else 0.0
+    floor_z = lowest_z_m(tiles)
     for T0, kind in _candidates(tiles, intrinsics, cfg):
         if T0[2, 3] < floor_z + cfg.min_camera_height_m:
             continue

@@ -35,7 +35,7 @@ from activescrew.hardware.safety import SafetyLimits, UnsafeMotion, check_stando
 from activescrew.mapping.coverage import CoverageConfig, next_look_past_view, sample_surfaces, update_coverage
 from activescrew.mapping.fusion import FusedScrew, FusionConfig, Observation, ViewRecord, fuse
 from activescrew.mapping.order import cost_matrix, path_cost, plan_order
-from activescrew.mapping.plan import Reachable, ScanConfig, ScanPlan, ik_reachability
+from activescrew.mapping.plan import Reachable, ScanConfig, ScanPlan, ik_reachability, lowest_z_m
 from activescrew.perception.segment import SegmentationError
 from activescrew.sim import ur10e
 
@@ -341,8 +341,7 @@ class PackMapper:
         samples = sample_surfaces(self.plan.tiles, cfg.coverage.spacing_m)
         update_coverage(samples, self.view_records, cfg.coverage)
         done = len(self.view_records)
-        corners = np.vstack([t.corners() for t in self.plan.tiles]) if self.plan.tiles else np.zeros((1, 3))
-        floor_z = float(corners[:, 2].min()) + cfg.scan.min_camera_height_m
+        floor_z = lowest_z_m(self.plan.tiles) + cfg.scan.min_camera_height_m
         intrinsics = self.view_records[0].intrinsics
         tried: list[FloatArray] = []
         taken = 0

@@ -100,22 +100,27 @@ def has_distortion(msg: Any) -> bool:
 
 def rgb_to_image(rgb: NDArray[np.uint8], header: Any = None, encoding: str = "rgb8") -> Any:
     """An H x W x 3 uint8 RGB array to a sensor_msgs/Image (``rgb8`` or ``bgr8``)."""
-    from sensor_msgs.msg import Image
-
     a = np.asarray(rgb)
     if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
         raise ConversionError(f"rgb_to_image: expected H x W x 3 uint8, got {a.dtype} {a.shape}")
     if encoding not in COLOUR_ENCODINGS:
         raise ConversionError(f"rgb_to_image: encoding {encoding!r} not supported (use one of {COLOUR_ENCODINGS})")
-    pixels = np.ascontiguousarray(a[..., ::-1] if encoding == "bgr8" else a)
+    return _image_message(a[..., ::-1] if encoding == "bgr8" else a, header, encoding)
+
+
+def _image_message(pixels: NDArray[Any], header: Any, encoding: str) -> Any:
+    """A little-endian sensor_msgs/Image of an H x W (x C) array already in the encoding's type."""
+    from sensor_msgs.msg import Image
+
+    values = np.ascontiguousarray(pixels)
     msg = Image()
     if header is not None:
         msg.header = header
-    msg.height, msg.width = int(a.shape[0]), int(a.shape[1])
+    msg.height, msg.width = int(values.shape[0]), int(values.shape[1])
     msg.encoding = encoding
     msg.is_bigendian = 0
-    msg.step = int(a.shape[1]) * 3
-    msg.data = pixels.tobytes()
+    msg.step = int(values.shape[1]) * int(np.prod(values.shape[2:], dtype=int)) * values.itemsize
+    msg.data = values.tobytes()
     return msg
 
 
@@ -123,8 +128,6 @@ def depth_to_image(
     depth_m: NDArray[np.floating], header: Any = None, encoding: str = "16UC1", depth_scale_m: float = 0.001
 ) -> Any:
     """An H x W depth array in metres to a sensor_msgs/Image (``16UC1`` in depth units or ``32FC1`` in m)."""
-    from sensor_msgs.msg import Image
-
     d = np.asarray(depth_m, dtype=np.float64)
     if d.ndim != 2:
         raise ConversionError(f"depth_to_image: expected H x W, got {d.shape}")
@@ -138,15 +141,7 @@ def depth_to_image(
         values = d.astype("<f4")
     else:
         raise ConversionError(f"depth_to_image: encoding {encoding!r} not supported (use one of {DEPTH_ENCODINGS})")
-    msg = Image()
-    if header is not None:
-        msg.header = header
-    msg.height, msg.width = int(d.shape[0]), int(d.shape[1])
-    msg.encoding = encoding
-    msg.is_bigendian = 0
-    msg.step = int(d.shape[1]) * values.itemsize
-    msg.data = np.ascontiguousarray(values).tobytes()
-    return msg
+    return _image_message(values, header, encoding)
 
 
 def intrinsics_to_camera_info(intrinsics: Intrinsics, header: Any = None) -> Any:
