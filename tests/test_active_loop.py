@@ -175,3 +175,20 @@ def test_a_box_that_cannot_be_segmented_falls_back_to_the_next_nearest():
     scene, arm = oblique_setup(0.0, 35.0)
     strict = run_loop(scene, arm, detector=GhostBoxDetector(scene, arm), config=ActiveLoopConfig(target_fallbacks=0))
     assert strict.outcome == "segmentation_failed"
+
+
+def test_post_detection_boxes_are_tightened_to_the_raised_depth():
+    scene, arm = oblique_setup(35.0, 40.0)
+    result = run_loop(scene, arm)
+    assert result.outcome == "converged", result.message
+    detected = result.post_detections_as_detected.boxes_xyxy.astype(float)
+    refined = result.post_detections.boxes_xyxy.astype(float)
+    # the detector double pads the disk's projected extent by 1 px on every side
+    disk = detected + np.array([1.0, 1.0, -1.0, -1.0])
+    assert np.abs(refined - disk).max() <= 1.0
+    assert np.abs(refined - disk).mean() < 0.6
+    assert [s.box_xyxy.tolist() for s in result.screws] == [b.tolist() for b in refined[: len(result.screws)]]
+
+    scene, arm = oblique_setup(35.0, 40.0)
+    plain = run_loop(scene, arm, config=ActiveLoopConfig(box_refinement=None))
+    assert np.array_equal(plain.post_detections.boxes_xyxy, plain.post_detections_as_detected.boxes_xyxy)

@@ -63,11 +63,27 @@ def test_near_neighbours_stay_apart():
     assert all(s.views == 3 for s in screws)
 
 
-def test_two_detections_in_one_view_are_never_one_screw():
+def test_two_detections_in_one_view_are_two_screws_unless_their_heads_would_overlap():
     a = np.array([0.6, 0.1, 0.12])
     cfg = FusionConfig(associate_radius_m=0.05)
     screws = fuse([obs(a, 0), obs(a + [0.008, 0, 0], 0, aim=a)], cfg)
     assert len(screws) == 2
+
+
+def test_duplicate_boxes_of_one_view_merge_also_across_classes():
+    # a network's two boxes on one head (one per class survives class-aware NMS), in every view
+    p = np.array([0.6, 0.1, 0.12])
+    observations = []
+    for v, t in enumerate((0, 15, 30)):
+        observations += [
+            obs(p, v, tilt=t, score=0.9),
+            obs(p, v, cls="hex_nut", tilt=t, score=0.4, offset=(0.0015, 0.0, 0.0)),
+        ]
+    screws = fuse(observations)
+    assert len(screws) == 1 and screws[0].class_name == "hex_screw"
+    assert screws[0].views == 3
+    strict = fuse(observations, FusionConfig(same_view_duplicate_radius_m=0.0))
+    assert len(strict) == 2  # without the rule, the duplicates of each view split into two screws
 
 
 def test_class_is_voted_and_confidence_reflects_disagreement():

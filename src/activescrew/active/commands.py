@@ -41,6 +41,10 @@ def _add_loop_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--standoff-m", type=float, default=0.30, help="camera-to-screw distance when aligned (0.30)")
     parser.add_argument("--angle-tol-deg", type=float, default=1.0, help="alignment tolerance, deg (1.0)")
     parser.add_argument("--max-iterations", type=int, default=5, help="alignment iterations before giving up (5)")
+    parser.add_argument(
+        "--no-box-refinement", action="store_true",
+        help="keep the detector's post-detection boxes instead of tightening them to the raised depth region",
+    )
 
 
 def configure_run(parser: argparse.ArgumentParser) -> None:
@@ -75,8 +79,12 @@ def configure_experiment(parser: argparse.ArgumentParser) -> None:
 def _loop_config(args: argparse.Namespace) -> Any:
     from activescrew.active.config import ActiveLoopConfig
 
+    defaults = ActiveLoopConfig()
     return ActiveLoopConfig(
-        standoff_m=args.standoff_m, angle_tolerance_deg=args.angle_tol_deg, max_iterations=args.max_iterations
+        standoff_m=args.standoff_m,
+        angle_tolerance_deg=args.angle_tol_deg,
+        max_iterations=args.max_iterations,
+        box_refinement=None if args.no_box_refinement else defaults.box_refinement,
     )
 
 
@@ -229,20 +237,27 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def run_experiment(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from tqdm import tqdm
 
     from activescrew.active.loop import as_detections
     from activescrew.active.simulation import coco_categories, coco_frame, coco_predictions, run_episode
     from activescrew.detection.evaluate import coco_map
+    from activescrew.perception.refine import refine_boxes
     from activescrew.sim import SimCell
 
+    config = _loop_config(args)
+    refinement = config.box_refinement
     scenes: list[dict[str, Any]] = []
     gt: dict[str, dict[str, Any]] = {
         k: {"images": [], "annotations": [], "categories": coco_categories()} for k in ("static", "active")
     }
     # mAP needs the low-score tail of the PR curve: a second pass over the same frames at --eval-conf
-    # (COCO practice); the loop's own detections, cut at --conf, are scored too, for comparison
-    preds: dict[str, list[dict[str, Any]]] = {"static": [], "active": []}
+    # (COCO practice), scored with the detector's boxes and with the depth-refined ones; the loop's
+    # own detections, cut at --conf, are scored too, for comparison
+    variants = ("as_detected", "refined") if refinement is not None else ("as_detected",)
+    preds: dict[tuple[str, str], list[dict[str, Any]]] = {(n, v): [] for n in ("static", "active") for v in variants}
     preds_loop: dict[str, list[dict[str, Any]]] = {"static": [], "active": []}
     scorer = None if args.truth_detector else load_detector(args.weights, args.eval_conf)[0]
     # the network is loaded once; the truth double belongs to each scene's cell
@@ -252,7 +267,7 @@ def run_experiment(args: argparse.Namespace) -> int:
         seed = args.seed + i
         with SimCell(seed) as cell:
             detector, label = network or _sim_detector(args, cell)
-            ep = run_episode(cell, detector, seed, _loop_config(args), start="oblique")
+            ep = run_episode(cell, detector, seed, config, start="oblique")
             k = cell.intrinsics
         scenes.append(
             {
@@ -273,18 +288,26 @@ def run_experiment(args: argparse.Namespace) -> int:
             gt[name]["images"].append(image)
             gt[name]["annotations"].extend(annotations)
             preds_loop[name].extend(coco_predictions(i + 1, dets))
-            if scorer is None:
-                preds[name].extend(coco_predictions(i + 1, dets))
-            elif frame is not None:
-                preds[name].extend(coco_predictions(i + 1, as_detections(scorer.detect(frame.rgb))))
-    out: dict[str, Any] = {"detector": label, "scenes": scenes}
+            if frame is None:
+                continue
+            if scorer is not None:
+                dets = as_detections(scorer.detect(frame.rgb))
+            preds[name, "as_detected"].extend(coco_predictions(i + 1, dets))
+            if refinement is not None and dets is not None:
+                boxes = refine_boxes(frame.depth_m, frame.intrinsics, dets.boxes_xyxy, refinement, config.seed)
+                refined = replace(dets, boxes_xyxy=boxes.astype(np.float32))
+                preds[name, "refined"].extend(coco_predictions(i + 1, refined))
+    out: dict[str, Any] = {"detector": label, "box_refinement": refinement is not None, "scenes": scenes}
     for name in ("static", "active"):
         for j, a in enumerate(gt[name]["annotations"]):
             a["id"] = j + 1
-        metrics = coco_map(gt[name], preds[name])
+        scored = {v: coco_map(gt[name], preds[name, v]) for v in variants}
         at_loop = coco_map(gt[name], preds_loop[name])
+        # the pipeline's own output: the plain detector at the start pose, refined boxes after the loop
+        main = scored["refined" if name == "active" and refinement is not None else "as_detected"]
         out[name] = {
-            "mAP50": metrics["mAP50"], "mAP75": metrics["mAP75"], "mAP": metrics["mAP"],
+            "mAP50": main["mAP50"], "mAP75": main["mAP75"], "mAP": main["mAP"],
+            **{v: {"mAP50": m["mAP50"], "mAP75": m["mAP75"], "mAP": m["mAP"]} for v, m in scored.items()},
             "at_loop_conf": {"conf": args.conf, "mAP50": at_loop["mAP50"], "mAP75": at_loop["mAP75"]},
         }
     angles = [s["final_angle_error_deg"] for s in scenes if s["final_angle_error_deg"] is not None]
@@ -297,14 +320,16 @@ def run_experiment(args: argparse.Namespace) -> int:
     )
     if scorer is not None:
         print(f"mAP from detections at score >= {args.eval_conf}; the loop's own detections are cut at {args.conf}")
-    print("| method | mAP50 (%) | mAP75 (%) | loop's detections: mAP50 / mAP75 (%) |")
-    print("|---|---|---|---|")
+    print("| method | boxes | mAP50 (%) | mAP75 (%) | loop's detections: mAP50 / mAP75 (%) |")
+    print("|---|---|---|---|---|")
     for name, title in (("static", "Normal (start pose)"), ("active", "With self-calibration")):
-        row, loop_row = out[name], out[name]["at_loop_conf"]
-        print(
-            f"| {title} | {100 * row['mAP50']:.2f} | {100 * row['mAP75']:.2f} "
-            f"| {100 * loop_row['mAP50']:.2f} / {100 * loop_row['mAP75']:.2f} |"
-        )
+        loop_row = out[name]["at_loop_conf"]
+        for v in variants:
+            row = out[name][v]
+            print(
+                f"| {title} | {v.replace('_', ' ')} | {100 * row['mAP50']:.2f} | {100 * row['mAP75']:.2f} "
+                f"| {100 * loop_row['mAP50']:.2f} / {100 * loop_row['mAP75']:.2f} |"
+            )
     print(
         f"median iterations {out['median_iterations']}, "
         f"median final angle error {out['median_final_angle_error_deg']} deg, "

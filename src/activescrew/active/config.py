@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
+
+from activescrew.perception.refine import BoxRefineConfig
 
 
 @dataclass(frozen=True)
@@ -29,6 +31,8 @@ class ActiveLoopConfig:
     max_steps_per_move: int = 200  # safety-capped steps one move may take before it counts as unreachable
     screw_top_percentile: float = 90.0  # height percentile of the screw part taken as the head's top
     seed: int = 0  # RANSAC seed; iteration i uses seed + i
+    # post-detection boxes tightened to the raised depth region (perception/refine.py); None = as detected
+    box_refinement: BoxRefineConfig | None = field(default_factory=BoxRefineConfig)
 
     def __post_init__(self) -> None:
         if self.standoff_m <= 0:

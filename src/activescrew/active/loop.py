@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -32,6 +33,7 @@ from activescrew.hardware.interfaces import (
     UnreachablePose,
 )
 from activescrew.hardware.safety import SafetyLimits, UnsafeMotion, check_standoff
+from activescrew.perception.refine import refine_boxes
 from activescrew.perception.segment import SegmentationError
 
 FloatArray = NDArray[np.float64]
@@ -314,7 +316,11 @@ class ActiveScrewDetector:
         t0 = time.perf_counter()
         screws: list[LocalizedScrew] = []
         assert record.plane is not None
-        for i, box in enumerate(record.detections.boxes_xyxy):
+        detections = record.detections
+        if cfg.box_refinement is not None and len(detections):
+            refined = refine_boxes(frame.depth_m, frame.intrinsics, detections.boxes_xyxy, cfg.box_refinement, cfg.seed)
+            detections = replace(detections, boxes_xyxy=refined.astype(np.float32))
+        for i, box in enumerate(detections.boxes_xyxy):
             try:
                 fit = fit_screw(
                     frame.rgb,
@@ -331,8 +337,8 @@ class ActiveScrewDetector:
             axis_camera = fit.plane.normal
             screws.append(
                 LocalizedScrew(
-                    class_name=record.detections.class_names[i],
-                    score=float(record.detections.scores[i]),
+                    class_name=detections.class_names[i],
+                    score=float(detections.scores[i]),
                     box_xyxy=np.asarray(box, dtype=float),
                     position_camera_m=fit.top_centre_m,
                     axis_camera=axis_camera,
@@ -349,7 +355,8 @@ class ActiveScrewDetector:
             iterations=iterations,
             screws=screws,
             post_frame=frame,
-            post_detections=record.detections,
+            post_detections=detections,
+            post_detections_as_detected=record.detections,
             post_T_base_camera=T_base_camera,
         )
 

@@ -118,7 +118,8 @@ class LoopResult:
     iterations: list[IterationRecord]
     screws: list[LocalizedScrew]  # post-detection, localised (empty on failures before it)
     post_frame: RGBDFrame | None = None  # the aligned view used for post-detection
-    post_detections: Detections2D | None = None
+    post_detections: Detections2D | None = None  # boxes refined with the depth when the config says so
+    post_detections_as_detected: Detections2D | None = None  # the detector's own boxes for the same view
     post_T_base_camera: FloatArray | None = None
 
     @property

@@ -1,7 +1,8 @@
 """Fusing the screw detections of many views into one list of unique screws (base frame).
 
 Each detection becomes an :class:`Observation` with its camera pose. Observations are associated
-greedily, best first, by 3-D distance (a tighter radius across classes, never two from one view),
+greedily, best first, by 3-D distance (a tighter radius across classes; two from one view only when
+they are so close that they must be duplicate boxes of one screw),
 positions are merged with inverse-variance weights (depth noise grows with z^2, oblique views are
 penalised), the class is voted, and the axis comes from the best-aligned plane fit.
 """
@@ -26,6 +27,9 @@ class FusionConfig:
 
     associate_radius_m: float = 0.010  # same-class detections closer than this are one screw, m
     associate_radius_other_class_m: float = 0.006  # ...and detections of different classes, m
+    # two detections of one view this close are one screw seen twice (a network's duplicate boxes, or
+    # one box per class): real heads cannot be this close, the smallest washer is 10 mm across, m
+    same_view_duplicate_radius_m: float = 0.004
     depth_noise_per_m: float = 0.08 / (430.0 * 0.05)  # D435 sigma_z = k z^2, k = subpixel / (f b), 1/m
     sigma_floor_m: float = 0.0003  # position sigma that no single view beats (calibration, pixels), m
     oblique_gain: float = 3.0  # sigma grows by (1 + gain * tan(view angle)): aligned views weigh more
@@ -43,6 +47,11 @@ class FusionConfig:
     def __post_init__(self) -> None:
         if self.associate_radius_m <= 0 or self.associate_radius_other_class_m <= 0:
             raise ValueError("FusionConfig: association radii must be positive")
+        if not 0 <= self.same_view_duplicate_radius_m < self.associate_radius_other_class_m:
+            raise ValueError(
+                "FusionConfig.same_view_duplicate_radius_m must be >= 0 and below associate_radius_other_class_m, "
+                f"got {self.same_view_duplicate_radius_m}"
+            )
         if not 0.0 <= self.min_confidence < 1.0:
             raise ValueError(f"FusionConfig.min_confidence must be in [0, 1), got {self.min_confidence}")
 
@@ -153,14 +162,13 @@ def associate(observations: list[Observation], config: FusionConfig | None = Non
         weight = 1.0 / sigmas[i] ** 2
         best, best_d = -1, math.inf
         for t, track in enumerate(tracks):
-            if obs.view_id in track.views:
-                continue  # one view never sees the same screw twice
             d = float(np.linalg.norm(track.position - obs.position_base_m))
-            radius = (
-                cfg.associate_radius_m
-                if track.leading_class() == obs.class_name
-                else (cfg.associate_radius_other_class_m)
-            )
+            if obs.view_id in track.views:
+                radius = cfg.same_view_duplicate_radius_m  # otherwise one view never sees a screw twice
+            elif track.leading_class() == obs.class_name:
+                radius = cfg.associate_radius_m
+            else:
+                radius = cfg.associate_radius_other_class_m
             if d < radius and d < best_d:
                 best, best_d = t, d
         if best < 0:
