@@ -37,13 +37,15 @@ def main() -> None:
 
     rows = []
     label = ""
+    # one network for all scenes: a fresh one pays its first-call set-up inside the timed iterations
+    network = None if args.truth_detector else load_detector(args.weights, 0.25)
     for i in tqdm(range(args.scenes), unit="scene", file=sys.stderr):
         seed = args.seed + i
         with SimCell(seed) as cell:
-            if args.truth_detector:
+            if network is None:
                 detector, label = SimTruthDetector(cell), "detector double reading the simulator's truth"
             else:
-                detector, label = load_detector(args.weights, 0.25)
+                detector, label = network
             ep = run_episode(cell, detector, seed)
         its = ep.result.iterations
         rows.append(

@@ -14,6 +14,15 @@ comparison: only the training views differ):
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views top      # runs/ft640-top
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed    # runs/ft640-mixed
 
+Stage 3 (the shipped checkpoint), stage 2 on mixed views continued for 10 epochs: 4 more with
+augmentation under a 48-epoch schedule, then 6 without augmentation at the final learning rate:
+
+    cp -r runs/ft640-mixed runs/ft640-mixed-48
+    .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed --out runs/ft640-mixed-48 \
+        --resume --epochs 48 --stop-after-epoch 28
+    .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed --out runs/ft640-mixed-48 \
+        --resume --epochs 34
+
 The recipe is the paper's (§3.2.2) through `activescrew train`, with the official YOLOX-nano
 augmentation (Mosaic scale 0.5-1.5, no MixUp) instead of the large models' (scale 0.1-2.0, MixUp):
 the screws in 640x480 views are 8-30 px, and a mosaic tile at scale 0.1 shrinks them below one
@@ -43,6 +52,7 @@ def main() -> None:
     parser.add_argument("--out", help="run folder (default runs/nano-sim-top or runs/ft640-VIEWS)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
+    parser.add_argument("--stop-after-epoch", type=int, help="end this session after that epoch (resumable)")
     args = parser.parse_args()
     base = args.stage == "base"
     if base and args.views != "top":
@@ -64,7 +74,7 @@ def main() -> None:
         threads=args.threads,
         augment=AugmentConfig(mosaic_scale=(0.5, 1.5), enable_mixup=False, mixup_prob=0.0),
     )
-    train(cfg, resume=out if args.resume else None)
+    train(cfg, resume=out if args.resume else None, stop_after_epoch=args.stop_after_epoch)
 
 
 if __name__ == "__main__":

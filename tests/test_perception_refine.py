@@ -74,3 +74,10 @@ def test_refine_boxes_keeps_the_order_and_shape():
     assert out.shape == (2, 4)
     assert out.tolist() == [[100.0, 300.0, 120.0, 318.0], list(map(float, TRUTH))]
     assert refine_boxes(depth, K, np.zeros((0, 4))).shape == (0, 4)
+
+
+def test_a_box_at_the_image_border_is_cropped_not_rejected():
+    depth = tilted_depth([(0, 100, 14, 122)])  # a head cut by the left border
+    result = refine_box(depth, K, [0.0, 99.0, 15.5, 123.0])
+    assert result.box_xyxy.tolist() == [0.0, 100.0, 14.0, 122.0]
+    assert result.moved.all()  # x1 follows the depth too: the head ends at the border
