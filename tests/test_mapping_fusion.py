@@ -1,6 +1,7 @@
 """Fusion of constructed detections: duplicates merged, neighbours kept apart, class vote, weights."""
 
 import numpy as np
+import pytest
 
 from activescrew.geometry.camera import Intrinsics
 from activescrew.geometry.transforms import look_along
@@ -186,3 +187,14 @@ def test_oblique_box_centre_is_taken_at_mid_height_of_the_head():
     assert np.linalg.norm(oblique_top_centre(fit, box, K, 0.5) - (p0 + n * h)) < 1e-6
     # fit_screw's own rule (the ray meets the raised plane) lands off the axis by h/2 * tan(40 deg)
     assert np.linalg.norm(oblique_top_centre(fit, box, K, 1.0) - (p0 + n * h)) > 0.002
+
+
+def test_weak_screws_are_dropped_from_the_final_map_only():
+    p = np.array([0.6, 0.1, 0.12])
+    weak = [obs(p, 0, score=0.45)]  # one untruncated view: confidence 0.45
+    assert fuse(weak) == []  # the final map's threshold is 0.5
+    scanning = FusionConfig(min_confidence=FusionConfig().scan_min_confidence)
+    kept = fuse(weak, scanning)
+    assert len(kept) == 1 and kept[0].confidence == pytest.approx(0.45)
+    with pytest.raises(ValueError, match="scan_min_confidence"):
+        FusionConfig(scan_min_confidence=1.0)

@@ -37,7 +37,8 @@ class FusionConfig:
     size_power: float = 4.0  # weight x (box size / the screw's largest box)^power: hiding shrinks boxes
     max_view_angle_deg: float = 52.0  # detections seen more obliquely are not fused (box centre off), deg
     aligned_angle_deg: float = 3.0  # a view this close to the screw's axis counts as aligned, deg
-    min_confidence: float = 0.35  # fused screws below this confidence are dropped
+    min_confidence: float = 0.5  # final-map screws below this confidence are dropped (chosen on packs 11000-11007)
+    scan_min_confidence: float = 0.35  # ...and while scanning, so that alignments and revisits can still confirm them
     drop_unreliable_single_view: bool = True  # drop screws seen in one view only, with an unreliable box
     miss_margin: float = 0.05  # a view "should have seen" a screw this far (image fraction) inside, -
     miss_max_angle_deg: float = 50.0  # ...from at most this angle off its axis, deg
@@ -52,8 +53,9 @@ class FusionConfig:
                 "FusionConfig.same_view_duplicate_radius_m must be >= 0 and below associate_radius_other_class_m, "
                 f"got {self.same_view_duplicate_radius_m}"
             )
-        if not 0.0 <= self.min_confidence < 1.0:
-            raise ValueError(f"FusionConfig.min_confidence must be in [0, 1), got {self.min_confidence}")
+        for name in ("min_confidence", "scan_min_confidence"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"FusionConfig.{name} must be in [0, 1), got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)

@@ -524,8 +524,12 @@ class PackMapper:
         if negative_evidence:
             screws = fuse(self.observations, self.config.fusion, self.view_records)
         else:
-            # while scanning, keep single unreliable sightings: they are what alignments and revisits are for
-            cfg = replace(self.config.fusion, drop_unreliable_single_view=False)
+            # while scanning, keep single unreliable and weak sightings: they are what alignments and revisits are for
+            cfg = replace(
+                self.config.fusion,
+                drop_unreliable_single_view=False,
+                min_confidence=self.config.fusion.scan_min_confidence,
+            )
             screws = fuse(self.observations, cfg)
         self.perception_ms["fusion"] += 1000 * (time.perf_counter() - t0)
         return screws
