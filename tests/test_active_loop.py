@@ -192,3 +192,16 @@ def test_post_detection_boxes_are_tightened_to_the_raised_depth():
     scene, arm = oblique_setup(35.0, 40.0)
     plain = run_loop(scene, arm, config=ActiveLoopConfig(box_refinement=None))
     assert np.array_equal(plain.post_detections.boxes_xyxy, plain.post_detections_as_detected.boxes_xyxy)
+
+
+def test_a_given_first_target_replaces_the_nearest_box():
+    scene, arm = oblique_setup(0.0, 40.0)
+    nearest = run_loop(scene, arm, config=ActiveLoopConfig(max_iterations=1)).iterations[0].target_position_base_m
+    other = max(scene.screws, key=lambda c: np.linalg.norm(c - nearest))
+    scene, arm = oblique_setup(0.0, 40.0)
+    loop = ActiveScrewDetector(
+        SceneDetector(scene, arm), FakeCamera(scene, arm), arm, ActiveLoopConfig(max_iterations=1), arm.limits
+    )
+    chosen = loop.run(first_target_base_m=other).iterations[0].target_position_base_m
+    assert np.linalg.norm(chosen - other) < 0.01
+    assert np.linalg.norm(chosen - nearest) > 0.02

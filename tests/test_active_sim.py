@@ -80,3 +80,15 @@ def test_experiment_scores_the_network_at_the_eval_threshold(tmp_path):
         # the eval pass holds the loop's boxes plus lower-scored ones, so AP can only rise
         assert row["mAP50"] >= loop_row["mAP50"] - 1e-9 and row["mAP75"] >= loop_row["mAP75"] - 1e-9
     assert doc["active"]["mAP50"] > doc["active"]["at_loop_conf"]["mAP50"] or doc["active"]["mAP50"] == 1.0
+    # the pipeline's output: the plain detector at the start pose, depth-refined boxes after the loop
+    assert doc["box_refinement"] is True
+    assert doc["static"]["mAP75"] == doc["static"]["as_detected"]["mAP75"]
+    assert doc["active"]["mAP75"] == doc["active"]["refined"]["mAP75"]
+
+
+def test_experiment_without_box_refinement_scores_the_detector_boxes(tmp_path):
+    doc = _experiment(tmp_path, "--truth-detector", "--no-box-refinement")
+    assert doc["box_refinement"] is False
+    for name in ("static", "active"):
+        assert "refined" not in doc[name]
+        assert doc[name]["mAP75"] == doc[name]["as_detected"]["mAP75"]

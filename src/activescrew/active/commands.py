@@ -237,14 +237,11 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def run_experiment(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
     from tqdm import tqdm
 
-    from activescrew.active.loop import as_detections
+    from activescrew.active.loop import as_detections, refined_detections
     from activescrew.active.simulation import coco_categories, coco_frame, coco_predictions, run_episode
     from activescrew.detection.evaluate import coco_map
-    from activescrew.perception.refine import refine_boxes
     from activescrew.sim import SimCell
 
     config = _loop_config(args)
@@ -294,8 +291,7 @@ def run_experiment(args: argparse.Namespace) -> int:
                 dets = as_detections(scorer.detect(frame.rgb))
             preds[name, "as_detected"].extend(coco_predictions(i + 1, dets))
             if refinement is not None and dets is not None:
-                boxes = refine_boxes(frame.depth_m, frame.intrinsics, dets.boxes_xyxy, refinement, config.seed)
-                refined = replace(dets, boxes_xyxy=boxes.astype(np.float32))
+                refined = refined_detections(frame, dets, refinement, config.seed)
                 preds[name, "refined"].extend(coco_predictions(i + 1, refined))
     out: dict[str, Any] = {"detector": label, "box_refinement": refinement is not None, "scenes": scenes}
     for name in ("static", "active"):

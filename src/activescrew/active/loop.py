@@ -9,7 +9,7 @@ from dataclasses import replace
 from typing import Any, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from activescrew.active.config import ActiveLoopConfig
 from activescrew.active.localize import ScrewFit, TooFewPoints, box_depth_m, fit_screw
@@ -33,7 +33,7 @@ from activescrew.hardware.interfaces import (
     UnreachablePose,
 )
 from activescrew.hardware.safety import SafetyLimits, UnsafeMotion, check_standoff
-from activescrew.perception.refine import refine_boxes
+from activescrew.perception.refine import BoxRefineConfig, refine_boxes
 from activescrew.perception.segment import SegmentationError
 
 FloatArray = NDArray[np.float64]
@@ -57,6 +57,16 @@ class _Abort(Exception):
         super().__init__(message)
         self.outcome = outcome
         self.message = message
+
+
+def refined_detections(
+    frame: RGBDFrame, detections: Detections2D, config: BoxRefineConfig, seed: int = 0
+) -> Detections2D:
+    """The detections with every box tightened to the raised depth region of ``frame`` (refine_boxes)."""
+    if len(detections) == 0:
+        return detections
+    boxes = refine_boxes(frame.depth_m, frame.intrinsics, detections.boxes_xyxy, config, seed)
+    return replace(detections, boxes_xyxy=boxes.astype(np.float32))
 
 
 def as_detections(result: Any) -> Detections2D:
@@ -94,10 +104,17 @@ class ActiveScrewDetector:
         self.on_iteration = on_iteration
 
     # --- public ------------------------------------------------------------------------------
-    def run(self) -> LoopResult:
+    def run(self, first_target_base_m: ArrayLike | None = None) -> LoopResult:
+        """Align, post-detect and localise; failures are outcomes of the result, never exceptions.
+
+        ``first_target_base_m`` (base frame, m): align with the box where this point projects in the
+        first view (the way later iterations track their target) instead of b_min, the nearest box.
+        """
         cfg = self.config
         iterations: list[IterationRecord] = []
-        previous_target: FloatArray | None = None
+        previous_target: FloatArray | None = (
+            None if first_target_base_m is None else np.asarray(first_target_base_m, dtype=float).reshape(3)
+        )
         try:
             record: IterationRecord | None = None
             for index in range(cfg.max_iterations):
@@ -317,9 +334,8 @@ class ActiveScrewDetector:
         screws: list[LocalizedScrew] = []
         assert record.plane is not None
         detections = record.detections
-        if cfg.box_refinement is not None and len(detections):
-            refined = refine_boxes(frame.depth_m, frame.intrinsics, detections.boxes_xyxy, cfg.box_refinement, cfg.seed)
-            detections = replace(detections, boxes_xyxy=refined.astype(np.float32))
+        if cfg.box_refinement is not None:
+            detections = refined_detections(frame, detections, cfg.box_refinement, cfg.seed)
         for i, box in enumerate(detections.boxes_xyxy):
             try:
                 fit = fit_screw(

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from activescrew.active.config import ActiveLoopConfig
 from activescrew.active.localize import TooFewPoints, box_centre_ray, box_depth_m, fit_screw
 from activescrew.active.loop import ActiveScrewDetector, ScrewDetector, as_detections
-from activescrew.active.records import Detections2D, LoopResult
+from activescrew.active.records import LoopResult
 from activescrew.geometry.plane import PlaneFitError
 from activescrew.geometry.transforms import (
     angle_between,
@@ -133,25 +133,6 @@ class _MotionMeter(Arm):
     @property
     def T_tcp_camera(self) -> NDArray[np.float64]:
         return self.inner.T_tcp_camera
-
-
-class _TargetedLoop(ActiveScrewDetector):
-    """The active loop, told which screw (base frame) to align with first instead of the nearest one."""
-
-    def __init__(self, *args: Any, first_target_base_m: FloatArray | None = None, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.first_target_base_m = first_target_base_m
-
-    def _choose_target(
-        self,
-        frame: RGBDFrame,
-        T_base_camera: FloatArray,
-        detections: Detections2D,
-        previous_target: FloatArray | None,
-    ) -> int:
-        if previous_target is None:
-            previous_target = self.first_target_base_m
-        return super()._choose_target(frame, T_base_camera, detections, previous_target)
 
 
 @dataclass
@@ -603,10 +584,8 @@ class PackMapper:
             row.update(outcome="unreachable", message=error, iterations=0)
             self.loops.append(row)
             return None
-        loop = _TargetedLoop(
-            self.detector, self.camera, self.meter, cfg.loop, self.limits, first_target_base_m=position
-        )
-        result = loop.run()
+        loop = ActiveScrewDetector(self.detector, self.camera, self.meter, cfg.loop, self.limits)
+        result = loop.run(first_target_base_m=position)
         row.update(outcome=result.outcome, message=result.message, iterations=len(result.iterations))
         self.loops.append(row)
         for it in result.iterations:
