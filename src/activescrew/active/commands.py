@@ -275,9 +275,11 @@ def run_experiment(args: argparse.Namespace) -> int:
             }
         )
         start_frame = ep.result.iterations[0].frame if ep.result.iterations else None
-        for name, truth, dets, frame in (
-            ("static", ep.start_truth, ep.start_detections, start_frame),
-            ("active", ep.final_truth, ep.final_detections, ep.result.post_frame),
+        post, post_raw = ep.result.post_frame, ep.result.post_detections_as_detected
+        # (the loop's own detections, the detector's boxes before any refinement, the frame)
+        for name, truth, dets, raw, frame in (
+            ("static", ep.start_truth, ep.start_detections, ep.start_detections, start_frame),
+            ("active", ep.final_truth, ep.final_detections, post_raw, post),
         ):
             if not truth:
                 continue
@@ -288,10 +290,10 @@ def run_experiment(args: argparse.Namespace) -> int:
             if frame is None:
                 continue
             if scorer is not None:
-                dets = as_detections(scorer.detect(frame.rgb))
-            preds[name, "as_detected"].extend(coco_predictions(i + 1, dets))
-            if refinement is not None and dets is not None:
-                refined = refined_detections(frame, dets, refinement, config.seed)
+                raw = as_detections(scorer.detect(frame.rgb))
+            preds[name, "as_detected"].extend(coco_predictions(i + 1, raw))
+            if refinement is not None and raw is not None:
+                refined = refined_detections(frame, raw, refinement, config.seed)
                 preds[name, "refined"].extend(coco_predictions(i + 1, refined))
     out: dict[str, Any] = {"detector": label, "box_refinement": refinement is not None, "scenes": scenes}
     for name in ("static", "active"):
