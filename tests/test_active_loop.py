@@ -205,3 +205,14 @@ def test_a_given_first_target_replaces_the_nearest_box():
     chosen = loop.run(first_target_base_m=other).iterations[0].target_position_base_m
     assert np.linalg.norm(chosen - other) < 0.01
     assert np.linalg.norm(chosen - nearest) > 0.02
+
+
+def test_report_labels_every_localised_post_detection_box():
+    from activescrew.active.report import post_detection_labels
+
+    scene, arm = oblique_setup(35.0, 40.0)
+    result = run_loop(scene, arm)
+    labels = post_detection_labels(result)
+    assert len(labels) == len(result.post_detections)
+    localised = [label for label in labels if label.endswith(" mm")]
+    assert len(localised) == len(result.screws) >= 2  # refined boxes still find their 3-D position

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import html
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +44,23 @@ def draw_detections(
             a, b = project(np.stack([top, tip]), k)
             cv2.arrowedLine(out, tuple(int(v) for v in a), tuple(int(v) for v in b), (255, 60, 200), 2, tipLength=0.25)
     return out
+
+
+def post_detection_labels(result: LoopResult) -> list[str]:
+    """One label per post-detection box: class, score and base-frame position (mm), or "(no 3-D)"."""
+    detections = result.post_detections
+    if detections is None:
+        return []
+    by_box = {tuple(np.round(s.box_xyxy, 2)): s for s in result.screws}
+    labels = []
+    for i, box in enumerate(detections.boxes_xyxy):
+        s = by_box.get(tuple(np.round(np.asarray(box, float), 2)))
+        if s is None:
+            labels.append(f"{detections.class_names[i]} (no 3-D)")
+        else:
+            x, y, z = s.position_base_m * 1000
+            labels.append(f"{s.class_name} {s.score:.2f} ({x:.0f},{y:.0f},{z:.0f}) mm")
+    return labels
 
 
 def _crop_stages(record: IterationRecord, scale: int = 6) -> dict[str, NDArray[np.uint8]]:
@@ -169,17 +187,10 @@ def write_report(
         sections.append("<h2>7. Views during alignment</h2><div class=row>" + "".join(views) + "</div>")
         sections.append("<h2>Convergence</h2>" + img(_convergence_plot(result, out / "convergence.png", truth), ""))
     if result.post_frame is not None and result.iterations:
-        final = result.iterations[-1]
-        labels = []
-        by_box = {tuple(np.round(s.box_xyxy, 2)): s for s in result.screws}
-        for i, box in enumerate(final.detections.boxes_xyxy):
-            s = by_box.get(tuple(np.round(np.asarray(box, float), 2)))
-            if s is None:
-                labels.append(f"{final.detections.class_names[i]} (no 3-D)")
-            else:
-                x, y, z = s.position_base_m * 1000
-                labels.append(f"{s.class_name} {s.score:.2f} ({x:.0f},{y:.0f},{z:.0f}) mm")
-        name = _save(out / "post_detection.png", draw_detections(result.post_frame.rgb, final, labels))
+        # the post-detection boxes as localised (refined with the depth when the loop did so)
+        final = replace(result.iterations[-1], detections=result.post_detections or result.iterations[-1].detections)
+        image = draw_detections(result.post_frame.rgb, final, post_detection_labels(result))
+        name = _save(out / "post_detection.png", image)
         sections.append("<h2>8. Post-detection with 3-D positions (base frame)</h2>" + img(name, "", 960))
     rows = "".join(
         f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(str(v))}</td></tr>"
