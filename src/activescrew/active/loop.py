@@ -187,8 +187,9 @@ class ActiveScrewDetector:
         record.timings_ms.update(capture=capture_ms, detect=detect_ms)
 
         t0 = time.perf_counter()
-        target = self._choose_target(frame, T_base_camera, detections, previous_target)
-        candidates = [target, *(i for i in self._nearest_order(frame, detections) if i != target)]
+        nearest = self._nearest_order(frame, detections)
+        target = self._choose_target(frame, T_base_camera, detections, previous_target, nearest)
+        candidates = [target, *(i for i in nearest if i != target)]
         for attempt, candidate in enumerate(candidates):
             try:
                 fit = self._fit_target(frame, detections.boxes_xyxy[candidate], index)
@@ -222,8 +223,9 @@ class ActiveScrewDetector:
         T_base_camera: FloatArray,
         detections: Detections2D,
         previous_target: FloatArray | None,
+        nearest: list[int],
     ) -> int:
-        """b_min: the box whose screw is nearest the camera; ties broken by distance to the image centre.
+        """b_min: ``nearest[0]``, the box whose screw is nearest the camera (``_nearest_order``).
 
         After the first iteration the box where the previous target estimate projects is kept, so a
         move that brings another screw closer does not switch targets.
@@ -243,7 +245,7 @@ class ActiveScrewDetector:
                 best = int(np.argmin(dist))
                 if dist[best] < max(float(size[best]), _TRACK_RADIUS_PX):
                     return best
-        return self._nearest_order(frame, detections)[0]
+        return nearest[0]
 
     def _nearest_order(self, frame: RGBDFrame, detections: Detections2D) -> list[int]:
         """Box indices nearest-screw first (camera-frame depth in 1 cm buckets, then distance to the centre)."""
