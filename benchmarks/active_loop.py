@@ -25,12 +25,14 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=10_000, help="first held-out pack seed")
     parser.add_argument("--weights", help="detector checkpoint; default: the shipped model")
     parser.add_argument("--truth-detector", action="store_true", help="detector double reading the sim's truth")
+    parser.add_argument("--box-refiner", help="box-refiner checkpoint or 'depth'; default: the shipped refiner")
     parser.add_argument("--json", help="write per-scene rows here")
     args = parser.parse_args()
+    args.no_box_refinement = False
 
     from tqdm import tqdm
 
-    from activescrew.active.commands import load_detector
+    from activescrew.active.commands import load_box_refiner, load_detector
     from activescrew.active.simulation import run_episode
     from activescrew.active.truth import SimTruthDetector
     from activescrew.sim import SimCell
@@ -39,6 +41,7 @@ def main() -> None:
     label = ""
     # one network for all scenes: a fresh one pays its first-call set-up inside the timed iterations
     network = None if args.truth_detector else load_detector(args.weights, 0.25)
+    refiner, refiner_label = load_box_refiner(args)
     for i in tqdm(range(args.scenes), unit="scene", file=sys.stderr):
         seed = args.seed + i
         with SimCell(seed) as cell:
@@ -46,7 +49,7 @@ def main() -> None:
                 detector, label = SimTruthDetector(cell), "detector double reading the simulator's truth"
             else:
                 detector, label = network
-            ep = run_episode(cell, detector, seed)
+            ep = run_episode(cell, detector, seed, box_refiner=refiner)
         its = ep.result.iterations
         rows.append(
             {
@@ -57,6 +60,7 @@ def main() -> None:
                 "target_position_error_mm": ep.truth.get("target_position_error_mm"),
                 "perception_ms": [it.timings_ms.get("perception") for it in its if "perception" in it.timings_ms],
                 "detect_ms": [it.timings_ms.get("detect") for it in its],
+                "refine_ms": [it.timings_ms["refine"] for it in its if "refine" in it.timings_ms],
             }
         )
 
@@ -68,7 +72,7 @@ def main() -> None:
     perception = [x for r in rows for x in r["perception_ms"]]
     detect = [x for r in rows for x in r["detect_ms"]]
     print(f"## Active loop, {args.scenes} held-out packs (seeds {args.seed}..{args.seed + args.scenes - 1})")
-    print(f"detector: {label}\n")
+    print(f"detector: {label}; post-detection boxes: {refiner_label}\n")
     print("| quantity | median / p90 | target |")
     print("|---|---|---|")
     print(f"| converged | {converged}/{len(rows)} | |")
@@ -78,6 +82,8 @@ def main() -> None:
     print(f"| target position error, truth (mm) | {position} | <= 1.5 (median) |")
     print(f"| perception per iteration, no network (ms) | {stat(perception)} | <= 30 |")
     print(f"| network forward per iteration (ms) | {stat(detect)} | reported |")
+    refine = [x for r in rows for x in r["refine_ms"]]
+    print(f"| post-detection box refinement, once per run (ms) | {stat(refine)} | reported |")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=1)

@@ -7,7 +7,10 @@ boxes of screws at least 30 % visible), which isolates planning, the active loop
 the network. A match is the same class within 5 mm (one-to-one, closest first). Arm motion is the
 simulated UR10e's joint motion under the default safety limits (joint speed cap 0.5 rad/s; the
 same joint moves at the UR10e's top joint speeds are shown too); perception is measured wall time
-on this machine (rendering counts as "capture").
+on this machine (rendering counts as "capture"). "In sight" screws are those some reachable,
+collision-free probe view (along the axis, and 30 or 50 deg off it) sees at least 30 % of
+(``screws_in_sight``); the rest lie under busbars, covers or cables. Recall over them is shown
+beside the recall over all screws, which is what the target is about.
 """
 
 from __future__ import annotations
@@ -24,9 +27,9 @@ import numpy as np
 TARGETS = {"recall": 0.99, "precision": 0.99, "median_position_error_mm": 1.5, "median_axis_error_deg": 1.0}
 
 
-def run_pack(seed: int, weights: str | None, conf: float, look_past_views: int) -> dict[str, Any]:
+def run_pack(seed: int, weights: str | None, conf: float, look_past_views: int, refiner: Any) -> dict[str, Any]:
     from activescrew.mapping.scan import MapConfig
-    from activescrew.mapping.simulation import map_simulated_pack
+    from activescrew.mapping.simulation import map_simulated_pack, score_map, screws_in_sight
     from activescrew.sim import SimCell
 
     t0 = time.perf_counter()
@@ -39,13 +42,20 @@ def run_pack(seed: int, weights: str | None, conf: float, look_past_views: int) 
             from activescrew.active.truth import SimTruthDetector
 
             detector = SimTruthDetector(cell)
-        result, truth = map_simulated_pack(cell, detector, MapConfig(look_past_views=look_past_views))
+        result, truth = map_simulated_pack(
+            cell, detector, MapConfig(look_past_views=look_past_views), box_refiner=refiner
+        )
+        wall_s = time.perf_counter() - t0
+        truth = score_map(cell, result.screws, in_sight=screws_in_sight(cell))
     cycle = result.cycle()
     return {
         "seed": seed,
-        "wall_s": round(time.perf_counter() - t0, 2),
+        "wall_s": round(wall_s, 2),
         **{k: truth[k] for k in ("recall", "precision", "median_position_error_mm", "median_axis_error_deg")},
         "truth_screws": truth["truth_screws"],
+        "in_sight_screws": truth["in_sight_screws"],
+        "recall_in_sight": truth["recall_in_sight"],
+        "out_of_sight_surfaces": truth["missed_out_of_sight"],
         "map_screws": truth["map_screws"],
         "missed_surfaces": truth["missed_surfaces"],
         "cycle": cycle,
@@ -63,8 +73,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold (0.25)")
     parser.add_argument("--look-past-views", type=int, default=0,
                         help="at most this many look-past views per pack (0 = off, the MapConfig default)")
+    parser.add_argument("--box-refiner", help="box-refiner checkpoint or 'depth' (default: the shipped refiner)")
     parser.add_argument("--json", dest="json_out", help="write the rows and the summary here")
     args = parser.parse_args(argv)
+    args.no_box_refinement = False
+    from activescrew.active.commands import load_box_refiner
+
+    refiner, refiner_label = load_box_refiner(args)
     if args.first_seed < 10_000:
         print("note: seeds below 10000 overlap the training packs", file=sys.stderr)
     label = (
@@ -74,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     rows = []
     for i in range(args.packs):
-        row = run_pack(args.first_seed + i, args.weights, args.conf, args.look_past_views)
+        row = run_pack(args.first_seed + i, args.weights, args.conf, args.look_past_views, refiner)
         rows.append(row)
         print(
             f"pack {row['seed']}: {row['map_screws']}/{row['truth_screws']} screws, {row['wall_s']} s wall",
@@ -83,24 +98,26 @@ def main(argv: list[str] | None = None) -> int:
 
     print(
         f"Whole-pack map, {label}, packs {args.first_seed}..{args.first_seed + args.packs - 1}, "
-        f"look-past views <= {args.look_past_views}\n"
+        f"look-past views <= {args.look_past_views}, aligned-view boxes: {refiner_label}\n"
     )
     print(
-        "| pack | screws (truth / map) | recall | precision | median pos. err. (mm) | median axis err. (deg) "
-        "| unaligned | cycle per screw (s) |"
+        "| pack | screws (truth / in sight / map) | recall | recall in sight | precision "
+        "| median pos. err. (mm) | median axis err. (deg) | unaligned | cycle per screw (s) |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['seed']} | {r['truth_screws']} / {r['map_screws']} "
-            f"| {r['recall']:.3f} | {r['precision']:.3f} "
+            f"| {r['seed']} | {r['truth_screws']} / {r['in_sight_screws']} / {r['map_screws']} "
+            f"| {r['recall']:.3f} | {r['recall_in_sight']:.3f} | {r['precision']:.3f} "
             f"| {r['median_position_error_mm']:.2f} | {r['median_axis_error_deg']:.2f} "
             f"| {r['cycle']['unresolved']} | {r['cycle']['per_screw_s']:.2f} |"
         )
     n_truth = sum(r["truth_screws"] for r in rows)
     n_map = sum(r["map_screws"] for r in rows)
+    n_sight = sum(r["in_sight_screws"] for r in rows)
     summary = {
         "recall": float(np.sum([r["recall"] * r["truth_screws"] for r in rows]) / n_truth),
+        "recall_in_sight": float(np.sum([r["recall_in_sight"] * r["in_sight_screws"] for r in rows]) / n_sight),
         "precision": float(np.sum([r["precision"] * r["map_screws"] for r in rows]) / n_map),
         "median_position_error_mm": float(np.median([r["median_position_error_mm"] for r in rows])),
         "median_axis_error_deg": float(np.median([r["median_axis_error_deg"] for r in rows])),
@@ -109,6 +126,11 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|")
     for key, target in TARGETS.items():
         value = summary[key]
+        if key == "recall":
+            print(
+                f"| recall over the {n_sight} of {n_truth} screws a reachable view sees >= 30 % of "
+                f"(not the target's definition) | {summary['recall_in_sight']:.3f} | ({target}) | - |"
+            )
         met = value >= target if key in ("recall", "precision") else value <= target
         print(
             f"| {key} (pooled recall/precision, median of pack medians) | {value:.3f} | {target} | "
@@ -140,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.json_out:
         Path(args.json_out).write_text(
-            json.dumps({"detector": label, "rows": rows, "summary": summary}, indent=1)
+            json.dumps({"detector": label, "box_refiner": refiner_label, "rows": rows, "summary": summary}, indent=1)
         )
     return 0
 

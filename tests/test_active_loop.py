@@ -189,9 +189,45 @@ def test_post_detection_boxes_are_tightened_to_the_raised_depth():
     assert np.abs(refined - disk).mean() < 0.6
     assert [s.box_xyxy.tolist() for s in result.screws] == [b.tolist() for b in refined[: len(result.screws)]]
 
+    for config in (ActiveLoopConfig(refine_boxes=False), ActiveLoopConfig(box_refinement=None)):
+        scene, arm = oblique_setup(35.0, 40.0)
+        plain = run_loop(scene, arm, config=config)
+        assert np.array_equal(plain.post_detections.boxes_xyxy, plain.post_detections_as_detected.boxes_xyxy)
+
+
+class ShiftingRefiner:
+    """A box-refiner double: moves every box 2 px right and records what it was given."""
+
+    def __init__(self):
+        self.calls = []
+
+    def refine(self, rgb, depth_m, boxes_xyxy):
+        self.calls.append((rgb.shape, depth_m.shape, np.asarray(boxes_xyxy).copy()))
+        return np.asarray(boxes_xyxy) + np.array([2.0, 0.0, 2.0, 0.0])
+
+
+def test_a_box_refiner_replaces_the_depth_rule_and_only_in_the_aligned_view():
     scene, arm = oblique_setup(35.0, 40.0)
-    plain = run_loop(scene, arm, config=ActiveLoopConfig(box_refinement=None))
-    assert np.array_equal(plain.post_detections.boxes_xyxy, plain.post_detections_as_detected.boxes_xyxy)
+    refiner = ShiftingRefiner()
+    loop = ActiveScrewDetector(
+        SceneDetector(scene, arm), FakeCamera(scene, arm), arm, ActiveLoopConfig(), arm.limits, box_refiner=refiner
+    )
+    result = loop.run()
+    assert result.outcome == "converged", result.message
+    assert len(refiner.calls) == 1  # the post-detection only, not the alignment iterations
+    detected = result.post_detections_as_detected.boxes_xyxy
+    assert np.array_equal(refiner.calls[0][2], detected)
+    assert np.allclose(result.post_detections.boxes_xyxy, detected + np.array([2.0, 0.0, 2.0, 0.0]))
+
+    scene, arm = oblique_setup(35.0, 40.0)
+    refiner = ShiftingRefiner()
+    loop = ActiveScrewDetector(
+        SceneDetector(scene, arm), FakeCamera(scene, arm), arm, ActiveLoopConfig(refine_boxes=False), arm.limits,
+        box_refiner=refiner,
+    )
+    result = loop.run()
+    assert not refiner.calls
+    assert np.array_equal(result.post_detections.boxes_xyxy, result.post_detections_as_detected.boxes_xyxy)
 
 
 def test_a_given_first_target_replaces_the_nearest_box():

@@ -92,3 +92,28 @@ def test_experiment_without_box_refinement_scores_the_detector_boxes(tmp_path):
     for name in ("static", "active"):
         assert "refined" not in doc[name]
         assert doc[name]["mAP75"] == doc[name]["as_detected"]["mAP75"]
+
+
+def test_box_refiner_options_pick_the_network_the_depth_rule_or_nothing(tmp_path):
+    from argparse import Namespace
+
+    import torch
+
+    from activescrew.active.commands import load_box_refiner
+    from activescrew.detection.refiner import BoxRefiner, RefinerConfig, build_box_refiner, save_refiner
+
+    torch.manual_seed(0)
+    save_refiner(tmp_path / "r", build_box_refiner(RefinerConfig(crop_px=16, widths=(8, 8, 8), hidden=8)), {})
+    refiner, label = load_box_refiner(Namespace(box_refiner=str(tmp_path / "r.safetensors"), no_box_refinement=False))
+    assert isinstance(refiner, BoxRefiner) and "r.safetensors" in label
+    assert load_box_refiner(Namespace(box_refiner="depth", no_box_refinement=False))[0] is None
+    refiner, label = load_box_refiner(Namespace(box_refiner=str(tmp_path / "r"), no_box_refinement=True))
+    assert refiner is None and "none" in label
+    with pytest.raises(SystemExit, match="not found"):
+        load_box_refiner(Namespace(box_refiner=str(tmp_path / "missing.safetensors"), no_box_refinement=False))
+
+
+def test_experiment_names_the_box_refiner_it_scored(tmp_path):
+    doc = _experiment(tmp_path, "--truth-detector", "--box-refiner", "depth")
+    assert doc["box_refinement"] is True and "depth rule" in doc["box_refiner"]
+    assert "refined" in doc["active"]

@@ -61,3 +61,15 @@ def test_a_pack_wider_than_the_reach_gets_several_base_positions():
 def test_bad_box_is_refused():
     with pytest.raises(ValueError, match="must exceed"):
         patches_from_box([0.5, 0, 0], [0.4, 1, 1])
+
+
+def test_the_near_side_in_front_of_the_robot_needs_views_turned_sideways():
+    # the near side faces the robot's base: straight views would put the camera inside the arm
+    patches = [p for p in patches_from_box([0.42, -0.4, 0.0], [0.82, 0.4, 0.15]) if p.name != "side_+x"]
+    straight = plan_scan(patches, K, REACH, ScanConfig(side_azimuths_deg=(0.0,)))
+    assert any(t.startswith("side_-x") for t in straight.uncovered)
+    turned = plan_scan(patches, K, REACH)
+    assert not turned.uncovered, turned.message
+    near = [v for v in turned.viewpoints if any(t.startswith("side_-x") for t in v.tiles)]
+    # some view of it looks along +x and sideways (optical axis with a y component)
+    assert any(v.T_ref_camera[0, 2] > 0.3 and abs(v.T_ref_camera[1, 2]) > 0.2 for v in near)

@@ -8,6 +8,7 @@ import pytest
 pytest.importorskip("mujoco")
 
 from activescrew.cli import main  # noqa: E402
+from activescrew.mapping.fusion import FusedScrew  # noqa: E402
 
 SEED = 74  # a small pack (37 screws) keeps this test short
 
@@ -80,3 +81,75 @@ def test_look_past_views_are_taken_where_cables_hide_a_surface(tmp_path):
 def test_negative_look_past_views_is_refused():
     with pytest.raises(SystemExit, match="look-past-views"):
         main(["map", "--sim", "--truth-detector", "--look-past-views", "-1"])
+
+
+def test_screws_under_a_busbar_are_out_of_sight_and_scored_apart():
+    from activescrew.mapping.simulation import score_map, screws_in_sight
+    from activescrew.sim import SimCell
+
+    # pack 11000: screws 39 and 51 sit under busbars, screw 32 on the open side wall
+    with SimCell(11000) as cell:
+        assert screws_in_sight(cell, screw_ids=[39, 51, 32]) == {32}
+        truth = cell.screws
+        found = [
+            FusedScrew(t.position_base_m, t.axis_base, t.class_name, 1.0, 1, 0.001, 0.0, True)
+            for j, t in enumerate(truth)
+            if j not in (39, 51, 32)
+        ]
+        in_sight = set(range(len(truth))) - {39, 51}
+        score = score_map(cell, found, in_sight=in_sight)
+    assert score["recall"] == round((len(truth) - 3) / len(truth), 4)
+    assert score["recall_in_sight"] == round((len(truth) - 3) / (len(truth) - 2), 4)
+    assert score["in_sight_screws"] == len(truth) - 2 and score["precision"] == 1.0
+
+
+class _PrintedHexDetector:
+    """The truth double plus a false box on a flat spot of a module cover (a printed hexagon)."""
+
+    SPOT = np.array([0.70, -0.20, 0.076])  # on module0_0 of pack 74, away from its screws, m
+
+    def __init__(self, cell):
+        from activescrew.active.truth import SimTruthDetector
+
+        self.cell, self.truth = cell, SimTruthDetector(cell)
+
+    def detect(self, rgb):
+        from types import SimpleNamespace
+
+        from activescrew.geometry.transforms import invert, transform_points
+
+        found = self.truth.detect(rgb)
+        p = transform_points(invert(self.cell.T_base_camera), self.SPOT)
+        k = self.cell.intrinsics
+        r = k.fx * 0.005 / p[2]  # a 10 mm wide "head"
+        u, v = k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy
+        if p[2] <= 0.1 or not (r < u < k.width - r and r < v < k.height - r):
+            return found
+        return SimpleNamespace(
+            boxes_xyxy=np.vstack([found.boxes_xyxy, [[u - r, v - r, u + r, v + r]]]).astype(np.float32),
+            scores=np.append(found.scores, 0.9).astype(np.float32),
+            labels=np.append(found.labels, 0),
+            class_names=[*found.class_names, "hex_screw"],
+        )
+
+
+def test_a_flat_false_detection_is_not_mapped():
+    from activescrew.mapping.scan import MapConfig
+    from activescrew.mapping.simulation import map_simulated_pack
+    from activescrew.sim import SimCell
+
+    nearest = {}
+    for min_height in (0.0, MapConfig().min_head_height_m):
+        with SimCell(SEED) as cell:
+            result, _ = map_simulated_pack(cell, _PrintedHexDetector(cell), MapConfig(min_head_height_m=min_height))
+        nearest[min_height] = min(float(np.linalg.norm(s.position_base_m - _PrintedHexDetector.SPOT))
+                                  for s in result.screws)
+    assert nearest[0.0] < 0.005  # without the height check the print becomes a screw
+    assert nearest[MapConfig().min_head_height_m] > 0.02
+
+
+def test_head_height_limits_are_checked():
+    from activescrew.mapping.scan import MapConfig
+
+    with pytest.raises(ValueError, match="min_head_height_m"):
+        MapConfig(min_head_height_m=0.02, max_head_height_m=0.01)

@@ -47,6 +47,22 @@ def test_screw_part_is_found_for_either_polarity(screw, background):
     assert ((seg.screw_mask | seg.background_mask) == crop).all()
 
 
+def test_dark_screw_on_dark_part_below_a_bright_edge_is_split_again():
+    # a black bracket screw: the bright flange edge in the ring takes the first threshold
+    rgb, box, (cx, cy, r) = hex_screw_scene(8, 30, centre=(80, 60), radius=10)
+    y1 = int(box[1])
+    rgb[: y1 - 6] = 140  # bright edge in the top of the margin ring only
+    first, _ = cv2.threshold(cv2.GaussianBlur(rgb[..., 0], (3, 3), 0), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    assert 30 < first < 140  # a plain Otsu puts screw and bracket on the same side
+    seg = segment_screw(rgb, box, margin=10)
+    assert not seg.screw_is_bright
+    yy, xx = np.mgrid[: rgb.shape[0], : rgb.shape[1]]
+    head = (xx - cx) ** 2 + (yy - cy) ** 2 <= (0.8 * r) ** 2
+    assert seg.screw_mask[head].all()
+    assert seg.screw_mask.sum() < 4 * head.sum()  # the bracket stays background
+    assert not seg.screw_mask[: y1 - 6].any()
+
+
 def test_crop_has_the_relaxed_margin_and_is_clipped_at_the_border():
     rgb, _, _ = hex_screw_scene(220, 50, centre=(20, 60))
     seg = segment_screw(rgb, (2.0, 40.0, 40.0, 80.0), margin=10)

@@ -41,9 +41,19 @@ def _add_loop_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--standoff-m", type=float, default=0.30, help="camera-to-screw distance when aligned (0.30)")
     parser.add_argument("--angle-tol-deg", type=float, default=1.0, help="alignment tolerance, deg (1.0)")
     parser.add_argument("--max-iterations", type=int, default=5, help="alignment iterations before giving up (5)")
+    add_box_refiner_options(parser)
+
+
+def add_box_refiner_options(parser: argparse.ArgumentParser) -> None:
+    """--box-refiner and --no-box-refinement: what tightens the aligned views' boxes."""
+    parser.add_argument(
+        "--box-refiner", metavar="PATH|depth",
+        help="what tightens the post-detection boxes: a box-refiner checkpoint (`activescrew train-refiner`), "
+             "or 'depth' for the raised-depth-region rule; default: the shipped refiner",
+    )
     parser.add_argument(
         "--no-box-refinement", action="store_true",
-        help="keep the detector's post-detection boxes instead of tightening them to the raised depth region",
+        help="keep the detector's post-detection boxes as they are",
     )
 
 
@@ -84,8 +94,31 @@ def _loop_config(args: argparse.Namespace) -> Any:
         standoff_m=args.standoff_m,
         angle_tolerance_deg=args.angle_tol_deg,
         max_iterations=args.max_iterations,
-        box_refinement=None if args.no_box_refinement else defaults.box_refinement,
+        refine_boxes=not args.no_box_refinement,
+        box_refinement=defaults.box_refinement,
     )
+
+
+def load_box_refiner(args: argparse.Namespace) -> tuple[Any, str]:
+    """The box refiner the options ask for (None: the depth rule or no refinement) and a label."""
+    if getattr(args, "no_box_refinement", False):
+        return None, "none (detector boxes)"
+    choice = getattr(args, "box_refiner", None)
+    if choice == "depth":
+        return None, "depth rule (perception/refine.py)"
+    from activescrew.models import DEFAULT_BOX_REFINER
+
+    path = Path(choice) if choice else DEFAULT_BOX_REFINER
+    if not path.exists() and not path.with_suffix(".safetensors").exists():
+        if choice:
+            raise SystemExit(f"--box-refiner {choice}: not found (train one with `activescrew train-refiner`)")
+        return None, "depth rule (perception/refine.py; no shipped refiner)"
+    from activescrew.detection.refiner import BoxRefiner
+
+    try:
+        return BoxRefiner.from_checkpoint(path), f"box refiner {path}"
+    except (FileNotFoundError, ValueError) as exc:
+        raise SystemExit(f"--box-refiner: {exc}") from None
 
 
 def load_detector(weights: str | None, conf: float) -> tuple[Any, str]:
@@ -111,17 +144,23 @@ def _sim_detector(args: argparse.Namespace, cell: Any) -> tuple[Any, str]:
     return load_detector(args.weights, args.conf)
 
 
-def summarise(result: Any, truth: dict[str, Any] | None, detector_label: str) -> dict[str, Any]:
-    """The JSON block and the tables for the terminal and the report."""
+def summarise(
+    result: Any, truth: dict[str, Any] | None, detector_label: str, boxes_label: str | None = None
+) -> dict[str, Any]:
+    """The JSON block and the tables for the terminal and the report (``boxes_label``: what
+    tightened the post-detection boxes)."""
     payload = result.to_json()
     if truth is not None:
         payload["truth"] = truth
     payload["detector"] = detector_label
+    if boxes_label is not None:
+        payload["post_detection_boxes"] = boxes_label
     its = [it for it in result.iterations if it.angle_error_deg is not None]
     perception = [it.timings_ms.get("perception", 0.0) for it in result.iterations]
     table = {
         "outcome": result.outcome,
         "detector": detector_label,
+        **({"post-detection boxes": boxes_label} if boxes_label is not None else {}),
         "iterations": len(result.iterations),
         "angle error per iteration (loop estimate, deg)": ", ".join(f"{it.angle_error_deg:.2f}" for it in its),
         "perception per iteration (median ms, without the network)": f"{np.median(perception):.1f}"
@@ -185,8 +224,11 @@ def _run_sim(args: argparse.Namespace, report: str | None, json_out: str | None,
 
     with SimCell(args.seed) as cell:
         detector, label = _sim_detector(args, cell)
-        episode = run_episode(cell, detector, args.seed, _loop_config(args), start=getattr(args, "start", "oblique"))
-    summary = summarise(episode.result, episode.truth, label)
+        refiner, boxes_label = load_box_refiner(args)
+        episode = run_episode(
+            cell, detector, args.seed, _loop_config(args), start=getattr(args, "start", "oblique"), box_refiner=refiner
+        )
+    summary = summarise(episode.result, episode.truth, label, boxes_label)
     print(f"simulated pack seed {args.seed}: {episode.result.message}")
     print_table(summary["table"])
     _write_outputs(summary, episode.result, json_out, report, title)
@@ -217,8 +259,9 @@ def _run_real(args: argparse.Namespace) -> int:
     arm = URArm(URConfig(host=args.host, hand_eye_file=Path(args.hand_eye), limits=limits))
     camera = RealSenseCamera(RealSenseConfig(bag_path=Path(args.bag) if args.bag else None))
     with arm, camera:
-        result = ActiveScrewDetector(detector, camera, arm, _loop_config(args), limits).run()
-    summary = summarise(result, None, label)
+        refiner, boxes_label = load_box_refiner(args)
+        result = ActiveScrewDetector(detector, camera, arm, _loop_config(args), limits, box_refiner=refiner).run()
+    summary = summarise(result, None, label, boxes_label)
     print(f"real cell: {result.message}")
     print_table(summary["table"])
     _write_outputs(summary, result, args.json_out, args.report, "Active screw detection, real cell")
@@ -245,15 +288,16 @@ def run_experiment(args: argparse.Namespace) -> int:
     from activescrew.sim import SimCell
 
     config = _loop_config(args)
-    refinement = config.box_refinement
+    refinement = config.refine_boxes
+    refiner, refiner_label = load_box_refiner(args)
     scenes: list[dict[str, Any]] = []
     gt: dict[str, dict[str, Any]] = {
         k: {"images": [], "annotations": [], "categories": coco_categories()} for k in ("static", "active")
     }
     # mAP needs the low-score tail of the PR curve: a second pass over the same frames at --eval-conf
-    # (COCO practice), scored with the detector's boxes and with the depth-refined ones; the loop's
+    # (COCO practice), scored with the detector's boxes and with the refined ones; the loop's
     # own detections, cut at --conf, are scored too, for comparison
-    variants = ("as_detected", "refined") if refinement is not None else ("as_detected",)
+    variants = ("as_detected", "refined") if refinement else ("as_detected",)
     preds: dict[tuple[str, str], list[dict[str, Any]]] = {(n, v): [] for n in ("static", "active") for v in variants}
     preds_loop: dict[str, list[dict[str, Any]]] = {"static": [], "active": []}
     scorer = None if args.truth_detector else load_detector(args.weights, args.eval_conf)[0]
@@ -264,7 +308,7 @@ def run_experiment(args: argparse.Namespace) -> int:
         seed = args.seed + i
         with SimCell(seed) as cell:
             detector, label = network or _sim_detector(args, cell)
-            ep = run_episode(cell, detector, seed, config, start="oblique")
+            ep = run_episode(cell, detector, seed, config, start="oblique", box_refiner=refiner)
             k = cell.intrinsics
         scenes.append(
             {
@@ -292,17 +336,22 @@ def run_experiment(args: argparse.Namespace) -> int:
             if scorer is not None:
                 raw = as_detections(scorer.detect(frame.rgb))
             preds[name, "as_detected"].extend(coco_predictions(i + 1, raw))
-            if refinement is not None and raw is not None:
-                refined = refined_detections(frame, raw, refinement, config.seed)
+            if refinement and raw is not None:
+                refined = refined_detections(frame, raw, config.box_refinement, config.seed, refiner)
                 preds[name, "refined"].extend(coco_predictions(i + 1, refined))
-    out: dict[str, Any] = {"detector": label, "box_refinement": refinement is not None, "scenes": scenes}
+    out: dict[str, Any] = {
+        "detector": label,
+        "box_refinement": refinement,
+        "box_refiner": refiner_label if refinement else None,
+        "scenes": scenes,
+    }
     for name in ("static", "active"):
         for j, a in enumerate(gt[name]["annotations"]):
             a["id"] = j + 1
         scored = {v: coco_map(gt[name], preds[name, v]) for v in variants}
         at_loop = coco_map(gt[name], preds_loop[name])
         # the pipeline's own output: the plain detector at the start pose, refined boxes after the loop
-        main = scored["refined" if name == "active" and refinement is not None else "as_detected"]
+        main = scored["refined" if name == "active" and refinement else "as_detected"]
         out[name] = {
             "mAP50": main["mAP50"], "mAP75": main["mAP75"], "mAP": main["mAP"],
             **{v: {"mAP50": m["mAP50"], "mAP75": m["mAP75"], "mAP": m["mAP"]} for v, m in scored.items()},
@@ -318,6 +367,8 @@ def run_experiment(args: argparse.Namespace) -> int:
     )
     if scorer is not None:
         print(f"mAP from detections at score >= {args.eval_conf}; the loop's own detections are cut at {args.conf}")
+    if refinement:
+        print(f"refined boxes: {refiner_label}")
     print("| method | boxes | mAP50 (%) | mAP75 (%) | loop's detections: mAP50 / mAP75 (%) |")
     print("|---|---|---|---|---|")
     for name, title in (("static", "Normal (start pose)"), ("active", "With self-calibration")):

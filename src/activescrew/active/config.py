@@ -31,7 +31,9 @@ class ActiveLoopConfig:
     max_steps_per_move: int = 200  # safety-capped steps one move may take before it counts as unreachable
     screw_top_percentile: float = 90.0  # height percentile of the screw part taken as the head's top
     seed: int = 0  # RANSAC seed; iteration i uses seed + i
-    # post-detection boxes tightened to the raised depth region (perception/refine.py); None = as detected
+    refine_boxes: bool = True  # tighten the post-detection boxes (False: keep the detector's boxes)
+    # ...by the loop's box_refiner network when it has one, else to the raised depth region with this
+    # rule (perception/refine.py); None: only a box_refiner refines
     box_refinement: BoxRefineConfig | None = field(default_factory=BoxRefineConfig)
 
     def __post_init__(self) -> None:

@@ -26,7 +26,8 @@ class ScrewFit:
     background_points: FloatArray  # [N, 3] camera frame, m
     plane: PlaneFit
     top_centre_m: FloatArray  # [3] camera frame, m
-    head_height_m: float  # top of the screw part above the background plane, m
+    head_height_m: float  # top of the screw part above the background plane, m (0 without depth on it)
+    head_height_points: int = 0  # screw-part depth points above the plane it was taken from
 
 
 def box_centre_ray(box_xyxy: ArrayLike, intrinsics: Intrinsics) -> FloatArray:
@@ -103,4 +104,4 @@ def fit_screw(
     along = float(plane.normal @ ray)
     # a ray grazing the surface has no stable intersection; fall back to the plane's point
     top = plane.point.copy() if abs(along) < 1e-6 else ray * (plane.offset_m + head_height) / along
-    return ScrewFit(seg, points, plane, top, head_height)
+    return ScrewFit(seg, points, plane, top, head_height, int(heights.size))

@@ -59,14 +59,36 @@ class _Abort(Exception):
         self.message = message
 
 
+class BoxRefiner(Protocol):
+    """Anything with ``refine(rgb, depth_m, boxes_xyxy) -> boxes [N, 4]`` (px), such as
+    ``activescrew.detection.refiner.BoxRefiner`` (a network trained on RGB-D crops)."""
+
+    def refine(self, rgb: NDArray[np.uint8], depth_m: NDArray[np.float32], boxes_xyxy: Any) -> Any: ...
+
+
 def refined_detections(
-    frame: RGBDFrame, detections: Detections2D, config: BoxRefineConfig, seed: int = 0
+    frame: RGBDFrame,
+    detections: Detections2D,
+    config: BoxRefineConfig | None,
+    seed: int = 0,
+    refiner: BoxRefiner | None = None,
 ) -> Detections2D:
-    """The detections with every box tightened to the raised depth region of ``frame`` (refine_boxes)."""
-    if len(detections) == 0:
+    """The detections with every box tightened: by ``refiner`` when given, else to the raised depth
+    region of ``frame`` (``refine_boxes`` with ``config``); unchanged when both are None."""
+    if len(detections) == 0 or (refiner is None and config is None):
         return detections
-    boxes = refine_boxes(frame.depth_m, frame.intrinsics, detections.boxes_xyxy, config, seed)
-    return replace(detections, boxes_xyxy=boxes.astype(np.float32))
+    if refiner is not None:
+        boxes = np.asarray(refiner.refine(frame.rgb, frame.depth_m, detections.boxes_xyxy), dtype=np.float32)
+        if boxes.shape != detections.boxes_xyxy.shape:
+            raise ValueError(
+                f"box refiner returned boxes of shape {boxes.shape} for {detections.boxes_xyxy.shape}"
+            )
+    else:
+        assert config is not None
+        boxes = refine_boxes(
+            frame.depth_m, frame.intrinsics, detections.boxes_xyxy, config, seed
+        ).astype(np.float32)
+    return replace(detections, boxes_xyxy=boxes)
 
 
 def as_detections(result: Any) -> Detections2D:
@@ -85,6 +107,8 @@ class ActiveScrewDetector:
 
     ``run()`` never raises for the failures the loop knows (see records.OUTCOMES); after any abort it
     commands no further motion. ``on_iteration`` is called with each finished IterationRecord.
+    ``box_refiner`` (a trained network, ``activescrew.detection.refiner``) tightens the
+    post-detection boxes; without one, ``config.box_refinement``'s depth rule does.
     """
 
     def __init__(
@@ -95,8 +119,10 @@ class ActiveScrewDetector:
         config: ActiveLoopConfig | None = None,
         limits: SafetyLimits | None = None,
         on_iteration: Callable[[IterationRecord], None] | None = None,
+        box_refiner: BoxRefiner | None = None,
     ) -> None:
         self.detector = detector
+        self.box_refiner = box_refiner
         self.camera = camera
         self.arm = arm
         self.config = config or ActiveLoopConfig()
@@ -336,8 +362,9 @@ class ActiveScrewDetector:
         screws: list[LocalizedScrew] = []
         assert record.plane is not None
         detections = record.detections
-        if cfg.box_refinement is not None:
-            detections = refined_detections(frame, detections, cfg.box_refinement, cfg.seed)
+        if cfg.refine_boxes:
+            detections = refined_detections(frame, detections, cfg.box_refinement, cfg.seed, self.box_refiner)
+        record.timings_ms["refine"] = 1000 * (time.perf_counter() - t0)
         for i, box in enumerate(detections.boxes_xyxy):
             try:
                 fit = fit_screw(
@@ -364,6 +391,7 @@ class ActiveScrewDetector:
                     axis_base=rotate_vectors(T_base_camera, axis_camera),
                     plane_inliers=int(fit.plane.inliers.sum()),
                     head_height_m=fit.head_height_m,
+                    head_height_points=fit.head_height_points,
                 )
             )
         record.timings_ms["post"] = 1000 * (time.perf_counter() - t0)

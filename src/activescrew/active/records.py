@@ -55,6 +55,7 @@ class LocalizedScrew:
     axis_base: FloatArray  # [3] base frame
     plane_inliers: int  # inliers of the local background plane (0 when the target's plane was reused)
     head_height_m: float  # top of the screw part above its background plane, m
+    head_height_points: int = 0  # depth points the height was taken from (0: no depth on the head)
 
     def to_json(self) -> dict[str, Any]:
         return {

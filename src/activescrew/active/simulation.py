@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from activescrew.active.config import ActiveLoopConfig
-from activescrew.active.loop import ActiveScrewDetector, ScrewDetector
+from activescrew.active.loop import ActiveScrewDetector, BoxRefiner, ScrewDetector
 from activescrew.active.records import Detections2D, LoopResult
 from activescrew.geometry.transforms import angle_between
 
@@ -79,6 +79,7 @@ def run_episode(
     seed: int,
     config: ActiveLoopConfig | None = None,
     start: str = "oblique",
+    box_refiner: BoxRefiner | None = None,
 ) -> Episode:
     """Put the camera at a sampled start view (``oblique``: 25-65 deg off a screw's normal), run the loop."""
     cell.reset_view(start, rng=seed)
@@ -91,7 +92,15 @@ def run_episode(
             start_detections.append(record.detections)
             start_frame_truth.append(list(cell.ground_truth()))
 
-    loop = ActiveScrewDetector(detector, cell.camera, cell.arm, config, cell.config.limits, on_iteration=remember_start)
+    loop = ActiveScrewDetector(
+        detector,
+        cell.camera,
+        cell.arm,
+        config,
+        cell.config.limits,
+        on_iteration=remember_start,
+        box_refiner=box_refiner,
+    )
     result = loop.run()
     final_truth = list(cell.ground_truth())
     return Episode(

@@ -96,15 +96,23 @@ def save_checkpoint(
     return weights, sidecar
 
 
-def read_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The JSON sidecar of one of our checkpoints (``path`` is the stem, the .json or the .safetensors)."""
-    sidecar = _stem(path).with_suffix(".json")
+def read_sidecar(sidecar: Path, what: str = "checkpoint metadata") -> dict[str, Any]:
+    """A JSON object file; FileNotFoundError or ValueError naming the file when it is missing or bad."""
     if not sidecar.is_file():
-        raise FileNotFoundError(f"checkpoint metadata {sidecar} not found")
+        raise FileNotFoundError(f"{what} {sidecar} not found")
     try:
         meta = json.loads(sidecar.read_text())
     except json.JSONDecodeError as exc:
         raise ValueError(f"{sidecar}: invalid JSON: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise ValueError(f"{sidecar}: expected a JSON object, got {type(meta).__name__}")
+    return meta
+
+
+def read_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The JSON sidecar of one of our checkpoints (``path`` is the stem, the .json or the .safetensors)."""
+    sidecar = _stem(path).with_suffix(".json")
+    meta = read_sidecar(sidecar)
     for key in ("model", "num_classes"):
         if key not in meta:
             raise ValueError(f"{sidecar}: missing field {key!r}")

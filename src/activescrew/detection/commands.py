@@ -9,6 +9,7 @@ import argparse
 import json
 import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -202,4 +203,58 @@ def run_export(args: argparse.Namespace) -> int:
     size = (args.img_size, args.img_size) if args.img_size else None
     path = export_onnx(args.weights, args.onnx, input_size=size, opset=args.opset)
     print(f"wrote {path}")
+    return 0
+
+
+def configure_train_refiner(parser: argparse.ArgumentParser) -> None:
+    from activescrew.detection.refiner_config import RefinerTrainConfig
+
+    d = RefinerTrainConfig(data=("unused",))
+    parser.add_argument("--data", nargs="+", help="simulator-format RGB-D dataset folder(s) (activescrew sim dataset)")
+    parser.add_argument("--val", nargs="*", default=[], help="held-out folder(s); default: a seeded 10 %% of --data")
+    parser.add_argument("--weights", help="detector whose boxes are refined (default: the shipped model)")
+    parser.add_argument("--out", default=d.out, help=f"run folder ({d.out})")
+    parser.add_argument("--epochs", type=int, default=None,
+                        help=f"epochs ({d.epochs}; with --resume: continue to this many)")
+    parser.add_argument("--batch-size", type=int, default=d.batch_size, help=f"samples per step ({d.batch_size})")
+    parser.add_argument("--lr", type=float, default=d.lr, help=f"AdamW peak learning rate ({d.lr})")
+    parser.add_argument("--detect-conf", type=float, default=d.detect_conf,
+                        help=f"detector boxes scoring at least this become samples ({d.detect_conf})")
+    parser.add_argument("--seed", type=int, default=d.seed, help=f"shuffling, flips and split seed ({d.seed})")
+    parser.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (0: torch's default)")
+    parser.add_argument("--resume", metavar="RUN", help="continue the run in this folder (its config.json)")
+
+
+def run_train_refiner(args: argparse.Namespace) -> int:
+    from activescrew.detection.refiner_config import RefinerTrainConfig
+    from activescrew.detection.refiner_train import train_refiner, with_epochs
+
+    if args.resume:
+        cfg_path = Path(args.resume) / "config.json"
+        if not cfg_path.is_file():
+            raise SystemExit(f"--resume {args.resume}: {cfg_path} not found")
+        cfg = with_epochs(RefinerTrainConfig.from_json(cfg_path.read_text()), args.epochs)
+        if args.threads:
+            cfg = replace(cfg, threads=args.threads)
+    else:
+        if not args.data:
+            raise SystemExit("train-refiner: give --data FOLDER [FOLDER ...] (or --resume RUN)")
+        cfg = RefinerTrainConfig(
+            data=tuple(args.data),
+            val_data=tuple(args.val),
+            weights=args.weights,
+            out=args.out,
+            epochs=args.epochs or RefinerTrainConfig(data=("unused",)).epochs,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            detect_conf=args.detect_conf,
+            seed=args.seed,
+            threads=args.threads,
+        )
+    try:
+        metrics = train_refiner(cfg, resume=args.resume)
+    except (FileNotFoundError, ValueError) as exc:
+        raise SystemExit(f"train-refiner: {exc}") from None
+    run = Path(args.resume or cfg.out)
+    print(f"box refiner: {run / 'best.safetensors'} (last epoch: {json.dumps(metrics)})")
     return 0

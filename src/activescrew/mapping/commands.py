@@ -9,10 +9,11 @@ from typing import Any
 
 
 def configure_map(parser: argparse.ArgumentParser) -> None:
-    from activescrew.active.commands import add_cell_options, add_detector_options
+    from activescrew.active.commands import add_box_refiner_options, add_cell_options, add_detector_options
 
     add_cell_options(parser, "map the pack")
     add_detector_options(parser)
+    add_box_refiner_options(parser)
     parser.add_argument(
         "--pack-box",
         help="real cell: pack bounding box in the base frame, 'xmin,ymin,zmin,xmax,ymax,zmax' in m",
@@ -85,11 +86,14 @@ def _summary(result: Any, truth: dict[str, Any] | None, label: str) -> None:
 
 
 def run_map(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from activescrew.mapping.scan import MapConfig
 
     if args.look_past_views < 0:
         raise SystemExit(f"--look-past-views must be >= 0, got {args.look_past_views}")
     config = MapConfig(revisit=not args.no_revisit, look_past_views=args.look_past_views)
+    config = replace(config, loop=replace(config.loop, refine_boxes=not args.no_box_refinement))
     if args.sim:
         return _run_sim(args, config)
     return _run_real(args, config)
@@ -98,6 +102,7 @@ def run_map(args: argparse.Namespace) -> int:
 def _run_sim(args: argparse.Namespace, config: Any) -> int:
     import numpy as np
 
+    from activescrew.active.commands import load_box_refiner
     from activescrew.mapping.plan import patches_from_pack
     from activescrew.mapping.simulation import map_simulated_pack
     from activescrew.sim import SimCell
@@ -116,7 +121,8 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
             from activescrew.active.commands import load_detector
 
             detector, label = load_detector(args.weights, args.conf)
-        result, truth = map_simulated_pack(cell, detector, config, progress=print)
+        refiner, _ = load_box_refiner(args)
+        result, truth = map_simulated_pack(cell, detector, config, progress=print, box_refiner=refiner)
         patches = patches_from_pack(cell.pack)
         truth_positions = np.array([s.position_base_m for s in cell.screws])
     payload = result.to_json()
@@ -161,7 +167,7 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
             "--hand-eye FILE is required on the real cell (run `activescrew calibrate hand-eye` first)"
         )
     lo, hi = _parse_box(args.pack_box)
-    from activescrew.active.commands import load_detector
+    from activescrew.active.commands import load_box_refiner, load_detector
     from activescrew.hardware.realsense import RealSenseCamera, RealSenseConfig
     from activescrew.hardware.safety import SafetyLimits
     from activescrew.hardware.ur import URArm, URConfig
@@ -187,7 +193,15 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
         if plan.uncovered:
             print("warning: the map will miss screws on the unseen tiles")
         result = PackMapper(
-            detector, camera, arm, plan, config, limits, change_base=_ask_operator, progress=print
+            detector,
+            camera,
+            arm,
+            plan,
+            config,
+            limits,
+            change_base=_ask_operator,
+            progress=print,
+            box_refiner=load_box_refiner(args)[0],
         ).run()
     payload = result.to_json()
     payload["detector"] = label

@@ -73,6 +73,7 @@ class Observation:
     source: str = "scan"  # "scan", "align" (active-loop views), "revisit" or "look_past"
     box_xyxy: FloatArray | None = None  # [4] the detection's box, px (edge coordinates)
     intrinsics: Intrinsics | None = None  # of the view, to project other estimates into the box
+    head_height_m: float | None = None  # raised part above the local plane, m; None: no depth on it
 
     @property
     def view_angle_deg(self) -> float:

@@ -41,6 +41,7 @@ class ScanConfig:
     image_margin: float = 0.10  # a tile is seen when its corners are this far (image fraction) inside
     max_view_angle_deg: float = 55.0  # ...and the optical axis is this close to the -normal, deg
     side_tilts_deg: tuple[float, ...] = (0.0, 30.0, 50.0)  # views of vertical faces raised by these, deg
+    side_azimuths_deg: tuple[float, ...] = (0.0, 35.0, -35.0)  # ...and turned about the vertical by these, deg
     vertical_below_deg: float = 60.0  # a surface whose normal is this far from +z counts as vertical, deg
     rolls_deg: tuple[float, ...] = (0.0, 90.0, -90.0, 180.0)  # camera rolls tried for reachability, deg
     base_step_m: float = 0.8  # spacing of automatic base positions along the pack's long axis, m
@@ -214,10 +215,14 @@ def _candidates(tiles: list[SurfacePatch], k: Intrinsics, cfg: ScanConfig) -> li
         if vertical:
             horizontal = t.normal - np.dot(t.normal, up) * up
             horizontal /= max(float(np.linalg.norm(horizontal)), 1e-12)
-            for tilt in cfg.side_tilts_deg:
-                a = math.radians(tilt)
-                d = math.cos(a) * horizontal + math.sin(a) * up
-                out.append((look_along(d, t.centre_m, cfg.standoff_m), "tilted" if tilt else "normal"))
+            across = np.cross(up, horizontal)
+            for azimuth in cfg.side_azimuths_deg:
+                b = math.radians(azimuth)
+                turned = math.cos(b) * horizontal + math.sin(b) * across
+                for tilt in cfg.side_tilts_deg:
+                    a = math.radians(tilt)
+                    d = math.cos(a) * turned + math.sin(a) * up
+                    out.append((look_along(d, t.centre_m, cfg.standoff_m), "tilted" if tilt else "normal"))
         else:
             out.append((look_along(t.normal, t.centre_m, cfg.standoff_m), "normal"))
     # a top-down grid over the upward tiles: fewer views where the pack is flat

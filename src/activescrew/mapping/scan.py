@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from activescrew.active.config import ActiveLoopConfig
 from activescrew.active.localize import TooFewPoints, box_centre_ray, box_depth_m, fit_screw
-from activescrew.active.loop import ActiveScrewDetector, ScrewDetector, as_detections
+from activescrew.active.loop import ActiveScrewDetector, BoxRefiner, ScrewDetector, as_detections
 from activescrew.active.records import LoopResult
 from activescrew.geometry.plane import PlaneFitError
 from activescrew.geometry.transforms import (
@@ -63,11 +63,21 @@ class MapConfig:
     box_centre_height: float = 0.5  # the box centre images the axis at this fraction of the head, -
     max_box_aspect: float = 1.6  # boxes longer than this / cos(view angle) are partly hidden, -
     depth_check_m: float = 0.010  # estimates this far from the depth inside their box are unreliable, m
+    # a box whose raised part (head height above the local plane) is lower than this is a print, a
+    # hole or a flat part, not a fastener: it is not used, m
+    min_head_height_m: float = 0.0015
+    # ...and one whose raised part is higher looks at something above the screw (a cable), m
+    max_head_height_m: float = 0.015
     retreat_m: float = 0.2  # a refused move first rises this far (at most to the start height), m
     depth_stride: int = 4  # keep every n-th depth pixel of each view for negative evidence
     turn_cost_m_per_rad: float = 0.2  # unscrewing order: cost of an approach-direction change, m/rad
 
     def __post_init__(self) -> None:
+        if not 0 <= self.min_head_height_m < self.max_head_height_m:
+            raise ValueError(
+                f"MapConfig: need 0 <= min_head_height_m < max_head_height_m, got "
+                f"{self.min_head_height_m} and {self.max_head_height_m}"
+            )
         if self.cluster_radius_m < 0 or self.max_alignments < 0 or self.look_past_views < 0 or self.depth_stride < 1:
             raise ValueError(
                 "MapConfig: cluster_radius_m, max_alignments, look_past_views must be >= 0 and depth_stride >= 1"
@@ -216,8 +226,10 @@ class PackMapper:
         change_base: Callable[[int, FloatArray], bool] | None = None,
         reachable: Reachable | None = None,
         progress: Callable[[str], None] | None = None,
+        box_refiner: BoxRefiner | None = None,
     ) -> None:
         self.detector = detector
+        self.box_refiner = box_refiner
         self.camera = camera
         self.meter = _MotionMeter(arm)
         self.plan = plan
@@ -378,13 +390,17 @@ class PackMapper:
     def _move_camera(self, T_base_camera: FloatArray) -> str | None:
         """Move in safety-capped steps until the camera arrives; the reason when it cannot.
 
-        When the straight move is refused, rise (at most to the start height), go back to the start
-        pose, then try again: the arm follows the IK branch it is on, and the plan was checked from
-        the start pose.
+        When the straight move is refused, go back to where it started (that path was just checked;
+        a move refused midway can leave the arm close to the pack), rise (at most to the start
+        height), go back to the start pose, then try again: the arm follows the IK branch it is on,
+        and the plan was checked from the start pose.
         """
+        before = self.meter.camera_pose()
         error = self._move_direct(T_base_camera)
         if error is None:
             return None
+        if not np.allclose(self.meter.camera_pose(), before, atol=1e-6):
+            self._move_direct(before)  # the next moves say whether it failed
         up = self.meter.camera_pose()
         up[2, 3] = min(up[2, 3] + self.config.retreat_m, self.T_home[2, 3])
         if up[2, 3] > self.meter.camera_pose()[2, 3]:
@@ -441,6 +457,12 @@ class PackMapper:
         cos_view = abs(float(np.dot(T_base_camera[:3, 2], axis_base)))
         return max(w, h) / max(min(w, h), 1.0) > self.config.max_box_aspect / max(cos_view, 0.3)
 
+    def _implausible_height(self, head_height_m: float, points: int) -> bool:
+        """A raised part too flat or too tall for a fastener (only judged where depth covers the head)."""
+        if points == 0:
+            return False
+        return not self.config.min_head_height_m <= head_height_m <= self.config.max_head_height_m
+
     def _capture_view(self, phase: str) -> int | None:
         """Capture, detect and localise every box of one view; returns its view id."""
         cfg = self.config.loop
@@ -474,7 +496,7 @@ class PackMapper:
                 except (SegmentationError, PlaneFitError) as exc:
                     log.info("view %d: box %d not localised: %s", view_id, i, exc)
                     break
-            if fit is None:
+            if fit is None or self._implausible_height(fit.head_height_m, fit.head_height_points):
                 continue
             top = oblique_top_centre(fit, box, frame.intrinsics, self.config.box_centre_height)
             self.observations.append(
@@ -486,12 +508,12 @@ class PackMapper:
                     view_id=view_id,
                     T_base_camera=self.T_ref_base @ T,
                     plane_inliers=int(fit.plane.inliers.sum()),
-                    truncated=self._truncated(
-                        np.asarray(box, float), frame, T, rotate_vectors(T, fit.plane.normal), top
-                    ),
+                    truncated=fit.head_height_points == 0
+                    or self._truncated(np.asarray(box, float), frame, T, rotate_vectors(T, fit.plane.normal), top),
                     source=phase,
                     box_xyxy=np.asarray(box, dtype=float),
                     intrinsics=frame.intrinsics,
+                    head_height_m=fit.head_height_m if fit.head_height_points else None,
                 )
             )
         t3 = time.perf_counter()
@@ -584,7 +606,9 @@ class PackMapper:
             row.update(outcome="unreachable", message=error, iterations=0)
             self.loops.append(row)
             return None
-        loop = ActiveScrewDetector(self.detector, self.camera, self.meter, cfg.loop, self.limits)
+        loop = ActiveScrewDetector(
+            self.detector, self.camera, self.meter, cfg.loop, self.limits, box_refiner=self.box_refiner
+        )
         result = loop.run(first_target_base_m=position)
         row.update(outcome=result.outcome, message=result.message, iterations=len(result.iterations))
         self.loops.append(row)
@@ -601,6 +625,8 @@ class PackMapper:
             phase, result.post_frame, result.post_T_base_camera, len(result.post_detections)
         )
         for s in result.screws:
+            if self._implausible_height(s.head_height_m, s.head_height_points):
+                continue
             self.observations.append(
                 Observation(
                     position_base_m=transform_points(self.T_ref_base, s.position_base_m),
@@ -610,7 +636,8 @@ class PackMapper:
                     view_id=view_id,
                     T_base_camera=T,
                     plane_inliers=s.plane_inliers,
-                    truncated=self._truncated(
+                    truncated=s.head_height_points == 0
+                    or self._truncated(
                         s.box_xyxy,
                         result.post_frame,
                         result.post_T_base_camera,
@@ -620,6 +647,7 @@ class PackMapper:
                     source=phase,
                     box_xyxy=np.asarray(s.box_xyxy, dtype=float),
                     intrinsics=result.post_frame.intrinsics,
+                    head_height_m=s.head_height_m if s.head_height_points else None,
                 )
             )
         return result

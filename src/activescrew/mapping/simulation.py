@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
-from activescrew.active.loop import ScrewDetector
-from activescrew.geometry.transforms import angle_between, invert
+from activescrew.active.loop import BoxRefiner, ScrewDetector
+from activescrew.geometry.transforms import angle_between, invert, look_along
+from activescrew.hardware.interfaces import CollisionError, UnreachablePose
 from activescrew.mapping.fusion import FusedScrew
 from activescrew.mapping.plan import Reachable, ScanPlan, ik_reachability, patches_from_pack, plan_scan
 from activescrew.mapping.scan import MapConfig, MapResult, PackMapper
@@ -49,10 +51,56 @@ def plan_for_cell(cell: Any, config: MapConfig | None = None) -> ScanPlan:
     )
 
 
-def score_map(cell: Any, screws: list[FusedScrew], radius_m: float = MATCH_RADIUS_M) -> dict[str, Any]:
+def screws_in_sight(
+    cell: Any,
+    min_visible_fraction: float = 0.3,
+    standoff_m: float = 0.3,
+    tilts_deg: tuple[float, ...] = (30.0, 50.0),
+    azimuths: int = 8,
+    screw_ids: list[int] | None = None,
+) -> set[int]:
+    """Truth screws some reachable, collision-free camera pose sees at least ``min_visible_fraction`` of.
+
+    Probes look at each screw along its axis and tilted by ``tilts_deg`` at ``azimuths`` turns, from
+    ``standoff_m``; a screw no probe sees (under a busbar, a cover or a cable) cannot be mapped before
+    the part above it is removed. ``screw_ids`` limits the probes to those screws. The camera is
+    moved, so call it after the run.
+    """
+    seen: set[int] = set()
+    for j in range(len(cell.screws)) if screw_ids is None else screw_ids:
+        screw = cell.screws[j]
+        n = screw.axis_base / np.linalg.norm(screw.axis_base)
+        e1 = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        directions = [n] + [
+            math.cos(math.radians(t)) * n
+            + math.sin(math.radians(t)) * (math.cos(a) * e1 + math.sin(a) * e2)
+            for t in tilts_deg
+            for a in np.arange(azimuths) * 2 * math.pi / azimuths
+        ]
+        for d in directions:
+            try:
+                cell.teleport_camera(look_along(d, screw.position_base_m, standoff_m))
+            except (UnreachablePose, CollisionError):
+                continue
+            cell.capture(noiseless=True)
+            if any(t.screw_id == j and t.visible_fraction >= min_visible_fraction for t in cell.ground_truth()):
+                seen.add(j)
+                break
+    return seen
+
+
+def score_map(
+    cell: Any,
+    screws: list[FusedScrew],
+    radius_m: float = MATCH_RADIUS_M,
+    in_sight: set[int] | None = None,
+) -> dict[str, Any]:
     """Recall, precision, median position error (mm) and axis error (deg) against all truth screws.
 
-    Matching is one-to-one, closest pairs first, same class within ``radius_m``.
+    Matching is one-to-one, closest pairs first, same class within ``radius_m``. With ``in_sight``
+    (truth indices, ``screws_in_sight``) the recall over those screws is added as ``recall_in_sight``.
     """
     truth = cell.screws
     pairs = []
@@ -74,6 +122,13 @@ def score_map(cell: Any, screws: list[FusedScrew], radius_m: float = MATCH_RADIU
         pos.append(1000 * d)
         ax.append(float(np.degrees(angle_between(screws[i].axis_base, truth[j].axis_base))))
     missed = [t for j, t in enumerate(truth) if j not in used_t]
+    extra: dict[str, Any] = {}
+    if in_sight is not None:
+        extra = {
+            "in_sight_screws": len(in_sight),
+            "recall_in_sight": round(len(used_t & in_sight) / len(in_sight), 4) if in_sight else None,
+            "missed_out_of_sight": sorted(t.surface_name for j, t in enumerate(truth) if j not in in_sight),
+        }
     return {
         "recall": round(len(used_t) / len(truth), 4) if truth else None,
         "precision": round(len(used_s) / len(screws), 4) if screws else None,
@@ -83,11 +138,16 @@ def score_map(cell: Any, screws: list[FusedScrew], radius_m: float = MATCH_RADIU
         "map_screws": len(screws),
         "matched": len(used_t),
         "missed_surfaces": sorted({t.surface_name for t in missed}),
+        **extra,
     }
 
 
 def map_simulated_pack(
-    cell: Any, detector: ScrewDetector, config: MapConfig | None = None, progress: Any = None
+    cell: Any,
+    detector: ScrewDetector,
+    config: MapConfig | None = None,
+    progress: Any = None,
+    box_refiner: BoxRefiner | None = None,
 ) -> tuple[MapResult, dict[str, Any]]:
     """Plan, scan and fuse the cell's pack; returns the map and its ``truth`` block."""
     cfg = config or MapConfig()
@@ -105,6 +165,7 @@ def map_simulated_pack(
         cell.config.limits,
         reachable=sim_reachability(cell),
         progress=progress,
+        box_refiner=box_refiner,
     )
     mapper.perception_ms["planning"] += planning_ms
     result = mapper.run()

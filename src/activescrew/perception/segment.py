@@ -18,6 +18,7 @@ from activescrew.geometry.camera import Intrinsics, depth_to_points
 BoolArray = NDArray[np.bool_]
 
 MIN_BOX_SIZE_PX = 4  # a box narrower or shorter than this has too few pixels for Otsu
+RESPLITS = 2  # times the background side is split again when the first threshold leaves the box empty
 
 
 class SegmentationError(ValueError):
@@ -72,8 +73,10 @@ def segment_screw(rgb: ArrayLike, box_xyxy: ArrayLike, margin: int = 10) -> Scre
     Polarity: the margin ring between the box and the crop edge is mostly background, so the Otsu
     class that dominates it is background and the other is the screw; when the crop has no ring
     (a box at the image border with the margin clipped away), the class at the box centre is the
-    screw. Of the screw-class components, those reaching the central half of the box (or else the one
-    nearest the box centre) form the screw, wrapped in their convex hull.
+    screw. If the box holds no screw-class pixel (another part's edge in the ring took the threshold),
+    the background side is thresholded again, at most RESPLITS times. Of the screw-class
+    components, those reaching the central half of the box (or else the one nearest the box
+    centre) form the screw, wrapped in their convex hull.
     A box at the border is cropped to the image; a box smaller than MIN_BOX_SIZE_PX or outside the
     image raises SegmentationError.
     """
@@ -103,6 +106,24 @@ def segment_screw(rgb: ArrayLike, box_xyxy: ArrayLike, margin: int = 10) -> Scre
         ]
         screw_is_bright = bool(centre.mean() >= 0.5) if centre.size else True
     screw_class = (bright == screw_is_bright) & in_box
+    screw_side = bright == screw_is_bright
+    side = np.ones_like(bright)
+    for _ in range(RESPLITS):
+        if np.any(screw_class) or not np.count_nonzero(ring):
+            break
+        # the whole box fell on the background side: an edge of another part in the ring took the
+        # threshold (a dark screw on a dark bracket below a bright flange); split that side again
+        side = side & ~screw_side
+        values = crop[side]
+        if values.size < 2 or int(values.min()) == int(values.max()):
+            break
+        threshold, _ = cv2.threshold(values.reshape(1, -1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        bright = side & (crop > threshold)
+        dark = side & ~bright
+        ring_side = ring & side
+        screw_is_bright = bool(np.count_nonzero(bright & ring_side) < np.count_nonzero(dark & ring_side))
+        screw_side = bright if screw_is_bright else dark
+        screw_class = screw_side & in_box
 
     n_labels, labels = cv2.connectedComponents(screw_class.astype(np.uint8), connectivity=8)
     if n_labels <= 1:
@@ -132,7 +153,7 @@ def segment_screw(rgb: ArrayLike, box_xyxy: ArrayLike, margin: int = 10) -> Scre
         crop_xyxy=(x0, y0, xe, ye),
         otsu_threshold=float(threshold),
         screw_is_bright=screw_is_bright,
-        otsu_mask=full(bright == screw_is_bright),
+        otsu_mask=full(screw_side),
         screw_mask=full(hull_crop),
         background_mask=full(~hull_crop),
         hull=(hull.reshape(-1, 2) + np.array([x0, y0])).astype(np.int32),
