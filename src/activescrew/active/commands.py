@@ -89,13 +89,11 @@ def configure_experiment(parser: argparse.ArgumentParser) -> None:
 def _loop_config(args: argparse.Namespace) -> Any:
     from activescrew.active.config import ActiveLoopConfig
 
-    defaults = ActiveLoopConfig()
     return ActiveLoopConfig(
         standoff_m=args.standoff_m,
         angle_tolerance_deg=args.angle_tol_deg,
         max_iterations=args.max_iterations,
         refine_boxes=not args.no_box_refinement,
-        box_refinement=defaults.box_refinement,
     )
 
 
@@ -256,10 +254,10 @@ def _run_real(args: argparse.Namespace) -> int:
     if not args.hand_eye:
         raise SystemExit("--hand-eye FILE is required on the real cell (run `activescrew calibrate hand-eye` first)")
     detector, label = load_detector(args.weights, args.conf)
+    refiner, boxes_label = load_box_refiner(args)  # before connecting: a bad path fails with the arm untouched
     arm = URArm(URConfig(host=args.host, hand_eye_file=Path(args.hand_eye), limits=limits))
     camera = RealSenseCamera(RealSenseConfig(bag_path=Path(args.bag) if args.bag else None))
     with arm, camera:
-        refiner, boxes_label = load_box_refiner(args)
         result = ActiveScrewDetector(detector, camera, arm, _loop_config(args), limits, box_refiner=refiner).run()
     summary = summarise(result, None, label, boxes_label)
     print(f"real cell: {result.message}")

@@ -177,6 +177,7 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
     limits = SafetyLimits.from_file(args.limits) if args.limits else SafetyLimits()
     print(limits.describe())
     detector, label = load_detector(args.weights, args.conf)
+    refiner, _ = load_box_refiner(args)  # before connecting: a bad path fails with the arm untouched
     arm = URArm(URConfig(host=args.host, hand_eye_file=Path(args.hand_eye), limits=limits))
     camera = RealSenseCamera(RealSenseConfig())
     patches = patches_from_box(lo, hi)
@@ -201,7 +202,7 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
             limits,
             change_base=_ask_operator,
             progress=print,
-            box_refiner=load_box_refiner(args)[0],
+            box_refiner=refiner,
         ).run()
     payload = result.to_json()
     payload["detector"] = label
