@@ -6,8 +6,9 @@ from hypothesis import strategies as st
 from activescrew.active.config import ActiveLoopConfig
 from activescrew.active.loop import ActiveScrewDetector
 from activescrew.geometry.transforms import angle_between, rotation_angle
+from activescrew.hardware.interfaces import UnreachablePose
 from activescrew.hardware.safety import SafetyLimits
-from tests.active_fakes import FakeCamera, SceneDetector, oblique_setup
+from tests.active_fakes import FakeArm, FakeCamera, SceneDetector, oblique_setup
 
 
 def run_loop(scene, arm, camera=None, detector=None, config=None, limits=None):
@@ -103,6 +104,41 @@ def test_move_refused_by_safety_limits_aborts_and_sends_nothing_more():
     assert sent <= 1  # the refused move raised before or at its first step
     for T in arm.commands:
         assert np.all(T[:3, 3] <= np.array(limits.workspace_max_m) + 1e-9)
+
+
+class _ArmThatCannotReachFarX(FakeArm):
+    """Refuses (before moving) any TCP target beyond x = 0.48 m, as an IK that has no solution there."""
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        self.targets = []  # targets of the commands sent
+
+    def move_to(self, T_base_tcp):
+        if T_base_tcp[0, 3] > 0.48:
+            raise UnreachablePose(f"no IK solution at x = {T_base_tcp[0, 3]:.3f} m")
+        self.targets.append(T_base_tcp.copy())
+        return super().move_to(T_base_tcp)
+
+
+def test_a_refused_first_pose_aligns_with_the_next_nearest_screw_instead():
+    # flat plate, screws at x = 0.50 (b_min, in the image centre), 0.46 and 0.50 (y = 0.035); only
+    # the pose over the second one can be reached
+    for fallbacks, outcome in ((2, "converged"), (0, "unreachable")):
+        scene, fake = oblique_setup(0.0, 40.0)
+        arm = _ArmThatCannotReachFarX(fake.tcp_pose(), fake.limits)
+        result = run_loop(scene, arm, config=ActiveLoopConfig(target_fallbacks=fallbacks))
+        assert result.outcome == outcome, result.message
+        assert all(T[0, 3] <= 0.48 for T in arm.targets)
+    assert np.linalg.norm(run_target(result) - scene.screws[0]) < 0.015  # the strict run stopped at b_min
+    scene, fake = oblique_setup(0.0, 40.0)
+    arm = _ArmThatCannotReachFarX(fake.tcp_pose(), fake.limits)
+    result = run_loop(scene, arm)
+    assert np.linalg.norm(run_target(result) - scene.screws[1]) < 0.015
+    assert arm.commands
+
+
+def run_target(result):
+    return result.iterations[-1].target_position_base_m
 
 
 def test_camera_that_stops_delivering_frames_aborts_safely():

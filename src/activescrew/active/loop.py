@@ -147,12 +147,15 @@ class ActiveScrewDetector:
                 record = self._observe(index, previous_target)
                 iterations.append(record)
                 assert record.target_position_base_m is not None and record.normal_base is not None
-                previous_target = record.target_position_base_m
                 if self._aligned(record):
                     if self.on_iteration:
                         self.on_iteration(record)
                     return self._post_detect("converged", "aligned within tolerance", iterations, record)
-                self._move_over_target(record)
+                if previous_target is None:
+                    self._move_over_nearest_reachable(record)
+                else:
+                    self._move_over_target(record)
+                previous_target = record.target_position_base_m
                 if self.on_iteration:
                     self.on_iteration(record)
             # not converged: localise from the view the last move reached
@@ -227,6 +230,12 @@ class ActiveScrewDetector:
                 continue
             target = candidate
             break
+        self._set_target(record, target, fit)
+        record.timings_ms["perception"] = 1000 * (time.perf_counter() - t0)
+        return record
+
+    def _set_target(self, record: IterationRecord, target: int, fit: tuple[ScrewFit, int]) -> None:
+        """Fill the record's target fields from the fit of box ``target``."""
         record.target_index = target
         record.margin_px = fit[1]
         screw_fit = fit[0]
@@ -234,14 +243,42 @@ class ActiveScrewDetector:
         record.background_points_camera = screw_fit.background_points
         record.plane = screw_fit.plane
         record.normal_camera = screw_fit.plane.normal
-        record.normal_base = rotate_vectors(T_base_camera, screw_fit.plane.normal)
-        record.target_position_base_m = transform_points(T_base_camera, screw_fit.top_centre_m)
+        record.normal_base = rotate_vectors(record.T_base_camera, screw_fit.plane.normal)
+        record.target_position_base_m = transform_points(record.T_base_camera, screw_fit.top_centre_m)
         record.angle_error_deg = float(np.degrees(angle_between([0.0, 0.0, 1.0], -screw_fit.plane.normal)))
-        x1, y1, x2, y2 = detections.boxes_xyxy[target]
-        k = frame.intrinsics
+        x1, y1, x2, y2 = record.detections.boxes_xyxy[target]
+        k = record.frame.intrinsics
         record.centre_error_px = float(np.hypot((x1 + x2) / 2 - 0.5 - k.cx, (y1 + y2) / 2 - 0.5 - k.cy))
-        record.timings_ms["perception"] = 1000 * (time.perf_counter() - t0)
-        return record
+
+    def _move_over_nearest_reachable(self, record: IterationRecord) -> None:
+        """The first move: when the arm refuses the pose over b_min before moving at all (outside the
+        safety envelope, unreachable, in collision), align with the next-nearest box instead, at most
+        ``target_fallbacks`` times. Nothing is sent for a refused pose."""
+        cfg = self.config
+        tried = {record.target_index}
+        order = self._nearest_order(record.frame, record.detections)
+        for attempt in range(cfg.target_fallbacks + 1):
+            before = self.arm.camera_pose()
+            try:
+                self._move_over_target(record)
+                return
+            except _Abort as exc:
+                refused = exc.outcome in ("unsafe_motion", "unreachable", "collision")
+                if not refused or attempt >= cfg.target_fallbacks or not np.allclose(self.arm.camera_pose(), before):
+                    raise
+                refusal = exc
+            for candidate in (i for i in order if i not in tried):
+                tried.add(candidate)
+                try:
+                    fit = self._fit_target(record.frame, record.detections.boxes_xyxy[candidate], record.index)
+                except _Abort:
+                    continue
+                log.info("pose over box %d refused (%s); aligning with box %d", record.target_index,
+                         refusal.message, candidate)
+                self._set_target(record, candidate, fit)
+                break
+            else:
+                raise refusal
 
     def _choose_target(
         self,
