@@ -256,7 +256,7 @@ class ActiveScrewDetector:
         ``target_fallbacks`` times. Nothing is sent for a refused pose."""
         cfg = self.config
         tried = {record.target_index}
-        order = self._nearest_order(record.frame, record.detections)
+        order: list[int] | None = None
         for attempt in range(cfg.target_fallbacks + 1):
             before = self.arm.camera_pose()
             try:
@@ -267,6 +267,8 @@ class ActiveScrewDetector:
                 if not refused or attempt >= cfg.target_fallbacks or not np.allclose(self.arm.camera_pose(), before):
                     raise
                 refusal = exc
+            if order is None:  # only a refusal needs it
+                order = self._nearest_order(record.frame, record.detections)
             for candidate in (i for i in order if i not in tried):
                 tried.add(candidate)
                 try:

@@ -10,6 +10,7 @@ network state is written atomically every epoch and ``resume`` continues a run e
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import logging
 import math
@@ -208,7 +209,8 @@ def train_refiner(
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(cfg.to_json() + "\n")
 
-    def make_detector() -> Any:
+    @functools.cache
+    def samples_detector() -> Any:  # loaded only when a sample cache is missing
         if detector is not None:
             return detector
         from activescrew.detection.detector import Detector
@@ -224,18 +226,12 @@ def train_refiner(
         n_val = max(1, round(cfg.val_fraction * len(train_images))) if cfg.val_fraction > 0 else 0
         val_images = [train_images[i] for i in order[:n_val]]
         train_images = [train_images[i] for i in order[n_val:]]
-    shared: dict[str, Any] = {}
-
-    def samples_of(images: list[_Image]) -> Any:
-        def make() -> dict[str, Tensor]:
-            if "detector" not in shared:
-                shared["detector"] = make_detector()
-            return build_samples(shared["detector"], images, cfg, progress)
-
-        return make
-
-    train = _cached_samples(run / "samples_train.safetensors", samples_of(train_images))
-    val = _cached_samples(run / "samples_val.safetensors", samples_of(val_images))
+    train = _cached_samples(
+        run / "samples_train.safetensors", lambda: build_samples(samples_detector(), train_images, cfg, progress)
+    )
+    val = _cached_samples(
+        run / "samples_val.safetensors", lambda: build_samples(samples_detector(), val_images, cfg, progress)
+    )
     if len(train["boxes"]) == 0:
         raise ValueError(f"no training samples: the detector matched no truth box in {', '.join(cfg.data)}")
 
