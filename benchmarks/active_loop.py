@@ -1,6 +1,7 @@
 """Active loop in simulation: iterations to converge, final errors and per-iteration timings.
 
     .venv/bin/python benchmarks/active_loop.py [--scenes 20] [--seed 10000] [--weights W | --truth-detector]
+        [--no-flip-tta]
 
 Prints a Markdown table: median/p90 of iterations, true final angle error (deg), target position error
 (mm), perception time per iteration (ms, everything but the network forward) and the network forward
@@ -26,6 +27,7 @@ def main() -> None:
     parser.add_argument("--weights", help="detector checkpoint; default: the shipped model")
     parser.add_argument("--truth-detector", action="store_true", help="detector double reading the sim's truth")
     parser.add_argument("--box-refiner", help="box-refiner checkpoint or 'depth'; default: the shipped refiner")
+    parser.add_argument("--no-flip-tta", action="store_true", help="network once per frame, not also mirrored")
     parser.add_argument("--json", help="write per-scene rows here")
     args = parser.parse_args()
     args.no_box_refinement = False
@@ -40,7 +42,7 @@ def main() -> None:
     rows = []
     label = ""
     # one network for all scenes: a fresh one pays its first-call set-up inside the timed iterations
-    network = None if args.truth_detector else load_detector(args.weights, 0.25)
+    network = None if args.truth_detector else load_detector(args.weights, 0.25, not args.no_flip_tta)
     refiner, refiner_label = load_box_refiner(args)
     for i in tqdm(range(args.scenes), unit="scene", file=sys.stderr):
         seed = args.seed + i

@@ -27,7 +27,9 @@ import numpy as np
 TARGETS = {"recall": 0.99, "precision": 0.99, "median_position_error_mm": 1.5, "median_axis_error_deg": 1.0}
 
 
-def run_pack(seed: int, weights: str | None, conf: float, look_past_views: int, refiner: Any) -> dict[str, Any]:
+def run_pack(
+    seed: int, weights: str | None, conf: float, look_past_views: int, refiner: Any, flip_tta: bool = False
+) -> dict[str, Any]:
     from activescrew.mapping.scan import MapConfig
     from activescrew.mapping.simulation import map_simulated_pack, score_map, screws_in_sight
     from activescrew.sim import SimCell
@@ -37,7 +39,7 @@ def run_pack(seed: int, weights: str | None, conf: float, look_past_views: int, 
         if weights:
             from activescrew.active.commands import load_detector
 
-            detector, _ = load_detector(weights, conf)
+            detector, _ = load_detector(weights, conf, flip_tta)
         else:
             from activescrew.active.truth import SimTruthDetector
 
@@ -74,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--look-past-views", type=int, default=0,
                         help="at most this many look-past views per pack (0 = off, the MapConfig default)")
     parser.add_argument("--box-refiner", help="box-refiner checkpoint or 'depth' (default: the shipped refiner)")
+    parser.add_argument("--flip-tta", action="store_true", help="also detect in the mirrored frame (map default: off)")
     parser.add_argument("--json", dest="json_out", help="write the rows and the summary here")
     args = parser.parse_args(argv)
     args.no_box_refinement = False
@@ -89,7 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     rows = []
     for i in range(args.packs):
-        row = run_pack(args.first_seed + i, args.weights, args.conf, args.look_past_views, refiner)
+        row = run_pack(
+            args.first_seed + i, args.weights, args.conf, args.look_past_views, refiner, args.flip_tta
+        )
         rows.append(row)
         print(
             f"pack {row['seed']}: {row['map_screws']}/{row['truth_screws']} screws, {row['wall_s']} s wall",

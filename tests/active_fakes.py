@@ -22,6 +22,7 @@ class Scene:
     screws: list[np.ndarray]  # disk centres on the plane, base frame
     radius_m: float = 0.008
     height_m: float = 0.006
+    flat: tuple[int, ...] = ()  # screws drawn as printed disks, level with the plane (no raised part)
     noise: bool = True
     seed: int = 0
     rng: np.random.Generator = field(init=False)
@@ -29,6 +30,9 @@ class Scene:
     def __post_init__(self) -> None:
         self.normal = self.normal / np.linalg.norm(self.normal)
         self.rng = np.random.default_rng(self.seed)
+
+    def _height(self, i: int) -> float:
+        return 0.0 if i in self.flat else self.height_m
 
     def render(self, T_base_camera: np.ndarray, k: Intrinsics = INTRINSICS) -> tuple[np.ndarray, np.ndarray]:
         u, v = np.meshgrid(np.arange(k.width), np.arange(k.height))
@@ -42,8 +46,8 @@ class Scene:
             t = (self.normal @ self.point - origin @ self.normal) / denom
         hit = (t > 0) & np.isfinite(t)
         depth[hit] = t[hit]  # z of rays_cam is 1, so t is the depth
-        for c in self.screws:
-            top = c + self.height_m * self.normal
+        for i, c in enumerate(self.screws):
+            top = c + self._height(i) * self.normal
             with np.errstate(divide="ignore", invalid="ignore"):
                 tt = ((top - origin) @ self.normal) / denom
             pts = origin + rays * tt[..., None]
@@ -58,8 +62,8 @@ class Scene:
     def boxes(self, T_base_camera: np.ndarray, k: Intrinsics = INTRINSICS) -> Detections2D:
         T_camera_base = invert(T_base_camera)
         boxes = []
-        for c in self.screws:
-            ring = [c + self.height_m * self.normal + self.radius_m * d for d in _disk_directions(self.normal)]
+        for i, c in enumerate(self.screws):
+            ring = [c + self._height(i) * self.normal + self.radius_m * d for d in _disk_directions(self.normal)]
             p = transform_points(T_camera_base, np.array(ring))
             if np.any(p[:, 2] <= 0):
                 continue

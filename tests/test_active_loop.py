@@ -137,6 +137,18 @@ def test_a_refused_first_pose_aligns_with_the_next_nearest_screw_instead():
     assert arm.commands
 
 
+@pytest.mark.parametrize(("tilt", "view"), [(0.0, 40.0), (35.0, 45.0)])
+def test_a_first_target_without_a_raised_head_is_passed_over(tilt, view):
+    # screw 0, b_min, is a printed disk level with the plane: Otsu splits it, but it is no fastener
+    for height_range, expected in (((0.0, 1.0), 0), (ActiveLoopConfig().head_height_range_m, 1)):
+        scene, arm = oblique_setup(tilt, view)
+        scene.flat = (0,)
+        result = run_loop(scene, arm, config=ActiveLoopConfig(head_height_range_m=height_range))
+        assert result.outcome == "converged", result.message
+        top = scene.screws[expected] + scene._height(expected) * scene.normal
+        assert np.linalg.norm(run_target(result) - top) < 0.002
+
+
 def run_target(result):
     return result.iterations[-1].target_position_base_m
 
@@ -288,3 +300,13 @@ def test_report_labels_every_localised_post_detection_box():
     assert len(labels) == len(result.post_detections)
     localised = [label for label in labels if label.endswith(" mm")]
     assert len(localised) == len(result.screws) >= 2  # refined boxes still find their 3-D position
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [{"standoff_m": 0.0}, {"max_iterations": 0}, {"target_fallbacks": -1}, {"head_height_range_m": (0.01, 0.005)}],
+)
+def test_config_rejects_values_that_cannot_work(bad):
+    name = next(iter(bad))
+    with pytest.raises(ValueError, match=name):
+        ActiveLoopConfig(**bad)

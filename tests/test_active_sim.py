@@ -27,6 +27,18 @@ def test_loop_converges_in_simulation_with_truth_boxes(seed):
     assert result.iterations[0].angle_error_deg > 20
 
 
+def test_a_run_that_stops_at_its_first_move_still_has_its_start_view_scored():
+    from activescrew.active.config import ActiveLoopConfig
+
+    with SimCell(1) as cell:
+        # a standoff below the safety minimum: the first move is refused before anything moves
+        episode = run_episode(cell, SimTruthDetector(cell), 1, ActiveLoopConfig(standoff_m=0.05))
+    assert episode.result.outcome == "unsafe_motion"
+    assert episode.start_detections is not None and len(episode.start_detections) > 0
+    assert episode.start_truth and episode.start_truth == episode.final_truth
+    assert episode.final_detections is None
+
+
 def test_run_cli_writes_json_and_report(tmp_path):
     out = tmp_path / "run.json"
     code = main(

@@ -118,6 +118,36 @@ def test_detector_maps_boxes_back_to_original_pixels() -> None:
     assert r_small.scores == pytest.approx([0.72])
 
 
+def test_flip_tta_unmirrors_the_second_pass() -> None:
+    # the planted box ignores the image, so the mirrored pass reports it mirrored: unmirrored, it lies
+    # at input x 160 - 80 .. 160 - 40, beside the first, and both survive NMS
+    det = Detector(_Planted(), ["hex_screw", "hex_nut"], input_size=(160, 160), flip_tta=True)
+    result = det.detect(np.zeros((200, 400, 3), np.uint8))  # scale 0.4
+    boxes = sorted(result.boxes_xyxy.tolist())
+    np.testing.assert_allclose(boxes, [[100, 50, 200, 150], [200, 50, 300, 150]], atol=1e-4)
+
+
+class _BrightSpot(nn.Module):
+    """One class-0 box of 20 x 20 input px centred on the bright pixels: mirror-equivariant."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = torch.zeros(x.shape[0], 5, 7)
+        for b in range(x.shape[0]):
+            ys, xs = torch.nonzero(x[b].sum(0) > 300, as_tuple=True)
+            out[b, 0] = torch.tensor(row(float(xs.float().mean()) + 0.5, float(ys.float().mean()) + 0.5,
+                                         20, 20, 0.9, [0.9, 0.1]))
+        return out
+
+
+def test_flip_tta_of_a_mirror_equivariant_detector_merges_into_the_same_box() -> None:
+    image = np.zeros((160, 160, 3), np.uint8)
+    image[30:50, 100:120] = 255
+    plain = Detector(_BrightSpot(), ["hex_screw", "hex_nut"], input_size=(160, 160)).detect(image)
+    tta = Detector(_BrightSpot(), ["hex_screw", "hex_nut"], input_size=(160, 160), flip_tta=True).detect(image)
+    np.testing.assert_allclose(plain.boxes_xyxy, [[100, 30, 120, 50]], atol=1e-4)
+    np.testing.assert_allclose(tta.boxes_xyxy, plain.boxes_xyxy, atol=1e-4)
+
+
 def test_detector_on_a_blank_image_returns_an_empty_typed_result() -> None:
     torch.manual_seed(0)
     det = Detector(build_model("yolox-nano", 2), ["hex_screw", "hex_nut"], input_size=(128, 128))
@@ -221,3 +251,18 @@ def test_onnx_export_parity_dynamic_batch_and_detector(tmp_path: Path) -> None:
     assert len(det.detect(np.zeros((50, 60, 3), np.uint8))) == 0
     with pytest.raises(ValueError, match="multiples of 32"):
         export_onnx(model, tmp_path / "bad.onnx", input_size=(100, 100))
+
+
+def test_loop_commands_detect_with_flip_tta_and_the_map_without_unless_told() -> None:
+    from activescrew.active.commands import load_detector
+    from activescrew.cli import build_parser
+
+    parser = build_parser()
+    cases = [(["run", "--sim"], True), (["demo"], True), (["experiment", "active-vs-static"], True),
+             (["map", "--sim"], False)]
+    for command, default in cases:
+        for extra, expected in (([], default), (["--no-flip-tta"], False), (["--flip-tta"], True)):
+            args = parser.parse_args(command + extra)
+            detector, label = load_detector(args.weights, args.conf, args.flip_tta)
+            assert detector.flip_tta is expected, command + extra
+            assert ("flip test-time augmentation" in label) is expected

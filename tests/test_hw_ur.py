@@ -37,6 +37,7 @@ class FakeRobot:
         self.safety_mode = 1
         self.protective_after_moves: int | None = None
         self.ik_ok = True
+        self.ik_refuses: Any = None  # pose -> True where the controller finds no IK solution
         self.raise_on: str | None = None
 
     def _log(self, *call: Any) -> None:
@@ -78,7 +79,7 @@ class FakeRobot:
         return True
 
     def getInverseKinematicsHasSolution(self, pose: list[float]) -> bool:
-        return self.ik_ok
+        return self.ik_ok and not (self.ik_refuses and self.ik_refuses(pose))
 
     def moveL(self, pose: list[float], speed: float, accel: float, asynchronous: bool) -> bool:
         self._log("moveL", list(pose), speed, accel, asynchronous)
@@ -209,6 +210,21 @@ def test_unreachable_pose_is_not_sent() -> None:
     with pytest.raises(UnreachablePose):
         arm.move_to(arm.tcp_pose() @ make_transform(translation=[0.01, 0, 0]))
     assert _moves(robot) == []
+
+
+@pytest.mark.parametrize(("refused_x", "what"), [((0.17, 1.0), "target"), ((0.07, 0.13), "waypoint")])
+def test_a_move_that_cannot_end_never_starts(refused_x: tuple[float, float], what: str) -> None:
+    # no IK solution beyond x0 + 0.17 m (the target), or only on the way (x0 + 0.07 to 0.13 m)
+    robot = FakeRobot()
+    arm = _arm(robot)
+    start = arm.tcp_pose()
+    x0 = start[0, 3]
+    robot.ik_refuses = lambda pose: x0 + refused_x[0] < pose[0] < x0 + refused_x[1]
+    with pytest.raises(UnreachablePose, match=what):
+        arm.move_to(make_transform(start[:3, :3], start[:3, 3] + [0.2, 0, 0]))
+    assert _moves(robot) == []
+    arm.move_to(make_transform(start[:3, :3], start[:3, 3] + [0.05, 0, 0]))
+    assert _moves(robot)
 
 
 def test_hand_eye_file_gives_T_tcp_camera(tmp_path) -> None:

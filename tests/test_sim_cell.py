@@ -231,6 +231,39 @@ def test_oblique_start_pose_angle_and_reach(cell: SimCell) -> None:
         cell.teleport_camera(T)
 
 
+def test_oblique_start_views_hold_the_arm_elbow_up() -> None:
+    # pack 11032's sampled start once lay in an IK branch with the upper arm level over the pack
+    # (elbow 6 mm above the shoulder), from where every move toward the pack collided
+    from activescrew.sim import ur10e
+
+    with SimCell(11032) as c:
+        c.reset_view("oblique", rng=11032)
+        shoulder, elbow, _ = ur10e.link_segments(c.arm.joint_positions())[1]
+        assert elbow[2] - shoulder[2] >= 0.10
+        assert not c.collisions(c.arm.joint_positions())
+
+
+def test_a_move_that_cannot_end_is_refused_before_the_first_step(cell: SimCell) -> None:
+    from activescrew.sim import ur10e
+
+    cell.reset_view("top", np.random.default_rng(1))
+    q0 = cell.arm.joint_positions()
+    T = cell.arm.tcp_pose()
+    target = make_transform(T[:3, :3], [0.02, 0.02, 0.5])  # the wrist centre inside the base's blind cylinder
+    assert not ur10e.inverse(target, q0)
+    first_step = cell.config.limits.limit_step(T, target)
+    assert ur10e.inverse(first_step, q0)  # the first capped step alone could be taken
+    with pytest.raises(UnreachablePose, match="target"):
+        cell.arm.move_to(target)
+    np.testing.assert_array_equal(cell.arm.joint_positions(), q0)
+    # a reachable target whose straight path crosses the blind cylinder around the base axis
+    across = make_transform(T[:3, :3], [-T[0, 3], -T[1, 3], T[2, 3]])
+    assert ur10e.inverse(across, q0)
+    with pytest.raises(UnreachablePose, match="on the way"):
+        cell.arm.move_to(across)
+    np.testing.assert_array_equal(cell.arm.joint_positions(), q0)
+
+
 def test_disconnected_camera_raises(cell: SimCell) -> None:
     cell.camera.disconnect()
     with pytest.raises(CameraDisconnected):

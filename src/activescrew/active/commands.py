@@ -14,8 +14,9 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
-def add_detector_options(parser: argparse.ArgumentParser) -> None:
-    """--weights, --truth-detector and --conf, shared by the commands that run a detector in the cell."""
+def add_detector_options(parser: argparse.ArgumentParser, flip_tta: bool = True) -> None:
+    """--weights, --truth-detector, --conf and --[no-]flip-tta (default ``flip_tta``), shared by the
+    commands that run a detector in the cell."""
     parser.add_argument("--weights", help="detector checkpoint (.safetensors or .onnx); default: the shipped model")
     parser.add_argument(
         "--truth-detector",
@@ -23,6 +24,11 @@ def add_detector_options(parser: argparse.ArgumentParser) -> None:
         help="simulation only: use a detector double that returns the simulator's true boxes",
     )
     parser.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold (0.25)")
+    parser.add_argument(
+        "--flip-tta", action=argparse.BooleanOptionalAction, default=flip_tta,
+        help="also detect in the mirrored frame, the boxes of both passes through one NMS (twice the network "
+             f"time); default: {'on' if flip_tta else 'off'}",
+    )
 
 
 def add_cell_options(parser: argparse.ArgumentParser, verb: str) -> None:
@@ -119,8 +125,8 @@ def load_box_refiner(args: argparse.Namespace) -> tuple[Any, str]:
         raise SystemExit(f"--box-refiner: {exc}") from None
 
 
-def load_detector(weights: str | None, conf: float) -> tuple[Any, str]:
-    """The detector and a label saying which one it is."""
+def load_detector(weights: str | None, conf: float, flip_tta: bool = True) -> tuple[Any, str]:
+    """The detector and a label saying which one it is (``flip_tta``: also detect in the mirrored frame)."""
     from activescrew.models import DEFAULT_WEIGHTS
 
     path = Path(weights) if weights else DEFAULT_WEIGHTS
@@ -131,7 +137,8 @@ def load_detector(weights: str | None, conf: float) -> tuple[Any, str]:
         )
     from activescrew.detection.detector import Detector
 
-    return Detector.from_checkpoint(path, conf_threshold=conf), f"YOLOX checkpoint {path}"
+    detector = Detector.from_checkpoint(path, conf_threshold=conf, flip_tta=flip_tta)
+    return detector, f"YOLOX checkpoint {path}" + (" with flip test-time augmentation" if flip_tta else "")
 
 
 def _sim_detector(args: argparse.Namespace, cell: Any) -> tuple[Any, str]:
@@ -139,7 +146,7 @@ def _sim_detector(args: argparse.Namespace, cell: Any) -> tuple[Any, str]:
         from activescrew.active.truth import SimTruthDetector
 
         return SimTruthDetector(cell), "detector double reading the simulator's truth (not a network)"
-    return load_detector(args.weights, args.conf)
+    return load_detector(args.weights, args.conf, args.flip_tta)
 
 
 def summarise(
@@ -253,7 +260,7 @@ def _run_real(args: argparse.Namespace) -> int:
     print(limits.describe())
     if not args.hand_eye:
         raise SystemExit("--hand-eye FILE is required on the real cell (run `activescrew calibrate hand-eye` first)")
-    detector, label = load_detector(args.weights, args.conf)
+    detector, label = load_detector(args.weights, args.conf, args.flip_tta)
     refiner, boxes_label = load_box_refiner(args)  # before connecting: a bad path fails with the arm untouched
     arm = URArm(URConfig(host=args.host, hand_eye_file=Path(args.hand_eye), limits=limits))
     camera = RealSenseCamera(RealSenseConfig(bag_path=Path(args.bag) if args.bag else None))
@@ -298,9 +305,9 @@ def run_experiment(args: argparse.Namespace) -> int:
     variants = ("as_detected", "refined") if refinement else ("as_detected",)
     preds: dict[tuple[str, str], list[dict[str, Any]]] = {(n, v): [] for n in ("static", "active") for v in variants}
     preds_loop: dict[str, list[dict[str, Any]]] = {"static": [], "active": []}
-    scorer = None if args.truth_detector else load_detector(args.weights, args.eval_conf)[0]
+    scorer = None if args.truth_detector else load_detector(args.weights, args.eval_conf, args.flip_tta)[0]
     # the network is loaded once; the truth double belongs to each scene's cell
-    network = None if args.truth_detector else load_detector(args.weights, args.conf)
+    network = None if args.truth_detector else load_detector(args.weights, args.conf, args.flip_tta)
     label = ""
     for i in tqdm(range(args.scenes), desc="active-vs-static", unit="scene", file=sys.stderr):
         seed = args.seed + i

@@ -27,6 +27,9 @@ class ActiveLoopConfig:
     no_screw_backoff_m: float = 0.10  # when nothing is detected, back the camera off along its axis by this, m
     no_screw_backoffs: int = 1  # how many back-offs to try before reporting no_screws
     target_fallbacks: int = 2  # when Otsu finds no screw in the chosen box, try this many next-nearest boxes
+    # the first target's raised part must be this high above its plane, else the next-nearest box is
+    # tried (within target_fallbacks), m; the whole-pack map's MapConfig filters observations alike
+    head_height_range_m: tuple[float, float] = (0.0015, 0.015)
     frame_retries: int = 3  # reads retried when a frame is missing or stale before aborting
     max_steps_per_move: int = 200  # safety-capped steps one move may take before it counts as unreachable
     screw_top_percentile: float = 90.0  # height percentile of the screw part taken as the head's top
@@ -43,6 +46,10 @@ class ActiveLoopConfig:
             raise ValueError(f"max_iterations must be at least 1, got {self.max_iterations}")
         if self.target_fallbacks < 0:
             raise ValueError(f"target_fallbacks must be >= 0, got {self.target_fallbacks}")
+        if not 0 <= self.head_height_range_m[0] < self.head_height_range_m[1]:
+            raise ValueError(
+                f"head_height_range_m must be (low, high) with 0 <= low < high, got {self.head_height_range_m}"
+            )
         if self.angle_tolerance_deg <= 0 or self.centre_tolerance_px <= 0:
             raise ValueError("angle_tolerance_deg and centre_tolerance_px must be positive")
 

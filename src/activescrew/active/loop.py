@@ -219,20 +219,34 @@ class ActiveScrewDetector:
         nearest = self._nearest_order(frame, detections)
         target = self._choose_target(frame, T_base_camera, detections, previous_target, nearest)
         candidates = [target, *(i for i in nearest if i != target)]
-        for attempt, candidate in enumerate(candidates):
+        last = min(cfg.target_fallbacks, len(candidates) - 1)
+        # when b_min is chosen freely, a fit whose raised part is no fastener head (a printed hexagon, a
+        # flat false detection, a cable above) is kept only if no next-nearest box does better
+        judge_head = previous_target is None
+        kept: tuple[int, tuple[ScrewFit, int]] | None = None
+        for attempt, candidate in enumerate(candidates[: last + 1]):
             try:
                 fit = self._fit_target(frame, detections.boxes_xyxy[candidate], index)
             except _Abort as exc:
                 # a box Otsu cannot split is rarely a screw: the next-nearest box is the better target
-                if exc.outcome != "segmentation_failed" or attempt >= min(cfg.target_fallbacks, len(candidates) - 1):
+                if kept is None and (exc.outcome != "segmentation_failed" or attempt >= last):
                     raise
-                log.info("box %d not segmented (%s); trying box %d", candidate, exc.message, candidates[attempt + 1])
+                log.info("box %d not segmented (%s)", candidate, exc.message)
                 continue
-            target = candidate
-            break
-        self._set_target(record, target, fit)
+            if not judge_head or self._plausible_head(fit[0]):
+                kept = (candidate, fit)
+                break
+            log.info("box %d: raised part %.1f mm high is no fastener head", candidate, 1000 * fit[0].head_height_m)
+            kept = kept or (candidate, fit)
+        assert kept is not None
+        self._set_target(record, *kept)
         record.timings_ms["perception"] = 1000 * (time.perf_counter() - t0)
         return record
+
+    def _plausible_head(self, fit: ScrewFit) -> bool:
+        """The raised part could be a fastener head (undecided, so plausible, without depth on it)."""
+        low, high = self.config.head_height_range_m
+        return fit.head_height_points == 0 or low <= fit.head_height_m <= high
 
     def _set_target(self, record: IterationRecord, target: int, fit: tuple[ScrewFit, int]) -> None:
         """Fill the record's target fields from the fit of box ``target``."""
@@ -274,6 +288,8 @@ class ActiveScrewDetector:
                 try:
                     fit = self._fit_target(record.frame, record.detections.boxes_xyxy[candidate], record.index)
                 except _Abort:
+                    continue
+                if not self._plausible_head(fit[0]):
                     continue
                 log.info("pose over box %d refused (%s); aligning with box %d", record.target_index,
                          refusal.message, candidate)

@@ -102,6 +102,11 @@ def run_episode(
         box_refiner=box_refiner,
     )
     result = loop.run()
+    if not start_detections and result.iterations:
+        # the loop stopped during its first move, before the callback; no frame was captured since,
+        # so the start view still counts for the "Normal" row
+        start_detections.append(result.iterations[0].detections)
+        start_frame_truth.append(list(cell.ground_truth()))
     final_truth = list(cell.ground_truth())
     return Episode(
         seed=seed,

@@ -112,6 +112,8 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
     p("--operating-conf", type=float, default=0.5, help="score threshold for precision/recall (default 0.5)")
     p("--input-size", type=_input_side, default=None, metavar="PX",
       help="square network input, px, multiple of 32 (default: the checkpoint's training size)")
+    p("--flip-tta", action="store_true",
+      help="also detect in the mirrored image, one NMS over both (as `run`, `map` and `experiment` do)")
 
 
 def _input_side(text: str) -> int:
@@ -131,7 +133,8 @@ def run_eval(args: argparse.Namespace) -> int:
     from activescrew.detection.evaluate import coco_map, format_table
 
     size = {} if args.input_size is None else {"input_size": (args.input_size, args.input_size)}
-    det = Detector.from_checkpoint(args.weights, conf_threshold=args.conf, nms_iou=args.nms, **size)
+    det = Detector.from_checkpoint(args.weights, conf_threshold=args.conf, nms_iou=args.nms, flip_tta=args.flip_tta,
+                                   **size)
     data = load_dataset(args.data, args.format, args.skip_bad, class_names=det.class_names,
                         val_fraction=args.val_fraction, seed=args.seed)
     samples = {"val": data.val, "train": data.train, "all": data.train + data.val}[args.split]
@@ -158,6 +161,7 @@ def configure_detect(parser: argparse.ArgumentParser) -> None:
     p("--json", action="store_true", help="also write detections.json (boxes xyxy px, scores, classes)")
     p("--conf", type=float, default=0.25, help="score threshold (default 0.25)")
     p("--nms", type=float, default=0.45, help="NMS IoU (default 0.45)")
+    p("--flip-tta", action="store_true", help="also detect in the mirrored image, one NMS over both")
 
 
 def run_detect(args: argparse.Namespace) -> int:
@@ -166,7 +170,7 @@ def run_detect(args: argparse.Namespace) -> int:
     from activescrew.detection.data.dataset import read_rgb
     from activescrew.detection.detector import Detector
 
-    det = Detector.from_checkpoint(args.weights, conf_threshold=args.conf, nms_iou=args.nms)
+    det = Detector.from_checkpoint(args.weights, conf_threshold=args.conf, nms_iou=args.nms, flip_tta=args.flip_tta)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     records = []

@@ -58,7 +58,8 @@ class Detector:
     IoU (0.45); ``channel_order`` the order the weights expect ("rgb" for our trainings, "bgr" for the
     official COCO weights); ``precision="bf16"`` runs the torch model under CPU bf16 autocast, and
     ``channels_last`` uses the NHWC memory format, ``fuse`` folds BatchNorm into the convs of a private
-    copy (the three only for torch models).
+    copy (the three only for torch models). ``flip_tta`` also runs the mirrored image and keeps the
+    union of both passes' boxes through the same NMS (test-time augmentation; twice the network time).
     """
 
     def __init__(
@@ -75,6 +76,7 @@ class Detector:
         class_agnostic: bool = False,
         max_detections: int = 300,
         fuse: bool = True,
+        flip_tta: bool = False,
     ) -> None:
         if len(input_size) != 2 or input_size[0] % 32 or input_size[1] % 32:
             raise ValueError(f"input_size must be (height, width), multiples of 32, got {tuple(input_size)}")
@@ -92,6 +94,7 @@ class Detector:
         self.channels_last = channels_last
         self.class_agnostic = class_agnostic
         self.max_detections = max_detections
+        self.flip_tta = flip_tta
         if isinstance(model, nn.Module):
             if fuse and isinstance(model, YOLOX):
                 model = fused_for_inference(model)
@@ -175,7 +178,19 @@ class Detector:
         if len(images) == 0:
             return []
         prepared = [letterbox(img, self.input_size, self.channel_order) for img in images]
-        outputs = self._forward(torch.stack([t for t, _, _ in prepared]))
+        batch = torch.stack([t for t, _, _ in prepared])
+        if not self.flip_tta:
+            outputs = self._forward(batch)  # [B, A, 5 + C]: cx, cy, w, h (input px), obj, classes
+        else:
+            n = batch.shape[0]
+            if isinstance(self.model, OnnxModel):  # an export may take one image per call
+                outputs, mirrored = self._forward(batch), self._forward(batch.flip(-1))
+            else:  # one forward of 2B images is cheaper than two of B (117 against 139 ms here)
+                both = self._forward(torch.cat([batch, batch.flip(-1)]))
+                outputs, mirrored = both[:n], both[n:]
+            width = float(batch.shape[-1])
+            mirrored = torch.cat([width - mirrored[..., :1], mirrored[..., 1:]], dim=-1)  # back to unmirrored cx
+            outputs = torch.cat([outputs, mirrored], dim=1)  # [B, 2A, 5 + C]
         dets = postprocess(
             outputs.cpu(),
             conf_threshold=self.conf_threshold,

@@ -196,7 +196,11 @@ class URArm(Arm):
         speed, accel = limits.cap_speed(self.config.speed_m_s, self.config.acceleration_m_s2)
         start = self._clock_s()
         current = self.tcp_pose()
-        n_planned = len(plan_steps(current, target, limits))  # raises UnsafeMotion before anything moves
+        planned = plan_steps(current, target, limits)  # raises UnsafeMotion before anything moves
+        n_planned = len(planned)
+        # a move that cannot end never starts: the controller accepts every planned segment end first
+        for i, waypoint in enumerate(planned):
+            self._check_pose_with_controller(waypoint, "target" if i == n_planned - 1 else "waypoint")
         sent_target = False
         for i in range(n_planned + 3):
             # done once the target itself was commanded and reached (or the arm was there already)
@@ -204,11 +208,7 @@ class URArm(Arm):
                 break
             command = limits.limit_step(current, target)
             sent_target = bool(np.allclose(command, target, atol=1e-12))
-            pose = [float(v) for v in pose_to_ur(command)]
-            if not self._call("isPoseWithinSafetyLimits", pose):
-                raise UnsafeMotion(f"the controller's safety configuration rejects pose {np.round(pose, 4).tolist()}")
-            if not self._call("getInverseKinematicsHasSolution", pose):
-                raise UnreachablePose(f"no inverse kinematics solution for pose {np.round(pose, 4).tolist()}")
+            pose = self._check_pose_with_controller(command, "pose")
             self._check_state("move")
             ok = self._call("moveL", pose, speed, accel, False)
             self._check_state("move")
@@ -230,6 +230,15 @@ class URArm(Arm):
             self._latch(f"stopL failed: {exc}")
 
     # --- internals -------------------------------------------------------------------------------
+    def _check_pose_with_controller(self, T_base_tcp: FloatArray, what: str) -> list[float]:
+        """The pose in UR convention, after the controller's safety limits and IK accept it."""
+        pose = [float(v) for v in pose_to_ur(T_base_tcp)]
+        if not self._call("isPoseWithinSafetyLimits", pose):
+            raise UnsafeMotion(f"the controller's safety configuration rejects {what} {np.round(pose, 4).tolist()}")
+        if not self._call("getInverseKinematicsHasSolution", pose):
+            raise UnreachablePose(f"no inverse kinematics solution for {what} {np.round(pose, 4).tolist()}")
+        return pose
+
     def _reached(self, current: FloatArray, target: FloatArray) -> bool:
         dist = float(np.linalg.norm(current[:3, 3] - target[:3, 3]))
         return (

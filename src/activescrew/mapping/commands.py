@@ -12,7 +12,8 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
     from activescrew.active.commands import add_box_refiner_options, add_cell_options, add_detector_options
 
     add_cell_options(parser, "map the pack")
-    add_detector_options(parser)
+    # off: in the map's many oblique scan views the mirrored pass's extra boxes cost precision
+    add_detector_options(parser, flip_tta=False)
     add_box_refiner_options(parser)
     parser.add_argument(
         "--pack-box",
@@ -120,7 +121,7 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
         else:
             from activescrew.active.commands import load_detector
 
-            detector, label = load_detector(args.weights, args.conf)
+            detector, label = load_detector(args.weights, args.conf, args.flip_tta)
         refiner, _ = load_box_refiner(args)
         result, truth = map_simulated_pack(cell, detector, config, progress=print, box_refiner=refiner)
         patches = patches_from_pack(cell.pack)
@@ -176,7 +177,7 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
 
     limits = SafetyLimits.from_file(args.limits) if args.limits else SafetyLimits()
     print(limits.describe())
-    detector, label = load_detector(args.weights, args.conf)
+    detector, label = load_detector(args.weights, args.conf, args.flip_tta)
     refiner, _ = load_box_refiner(args)  # before connecting: a bad path fails with the arm untouched
     arm = URArm(URConfig(host=args.host, hand_eye_file=Path(args.hand_eye), limits=limits))
     camera = RealSenseCamera(RealSenseConfig())

@@ -31,7 +31,7 @@ from activescrew.hardware.interfaces import (
     RGBDFrame,
     UnreachablePose,
 )
-from activescrew.hardware.safety import UnsafeMotion
+from activescrew.hardware.safety import UnsafeMotion, plan_steps
 from activescrew.sim import ur10e
 from activescrew.sim.config import SimConfig, TexturedPlane
 from activescrew.sim.noise import GaussianBank, apply_colour_model, apply_depth_noise
@@ -45,6 +45,10 @@ log = logging.getLogger(__name__)
 _ZFAR_M = 10.0
 _EXTENT = 2.0
 _HIDDEN_GROUP = 4  # arm and camera housing: collision only, never in the camera image
+# Oblique start views hold the arm elbow-up, as an operator jogs a UR over a table: the elbow at
+# least this far above the shoulder, m. Without it the sampler accepted IK branches whose upper arm
+# lay level a few cm above the pack, from where no move toward the pack is free of collisions.
+START_MIN_ELBOW_RISE_M = 0.10
 
 
 def _preload_triton() -> None:
@@ -120,6 +124,7 @@ class SimArm(Arm):
     def __init__(self, cell: SimCell, q0: FloatArray) -> None:
         self._cell = cell
         self._q = np.array(q0, dtype=float)
+        self._path_checked_for: FloatArray | None = None  # target whose whole path has IK solutions
         self._connected = True
         self.stopped = False
 
@@ -142,12 +147,15 @@ class SimArm(Arm):
     def move_to(self, T_base_tcp: NDArray[np.float64]) -> MoveResult:
         """One step toward T_base_tcp, as shortened by the safety envelope (see ``MoveResult.clamped``).
 
-        Raises UnsafeMotion (envelope), UnreachablePose (no IK solution within the joint limits) or
-        CollisionError (the joint path would bring the arm or camera into the pack or table).
+        Raises UnsafeMotion (envelope), UnreachablePose (no IK solution within the joint limits for
+        the step or anywhere on the straight path to the target) or CollisionError (the joint path
+        would bring the arm or camera into the pack or table).
         """
         target = check_transform(T_base_tcp, "T_base_tcp")
         limits = self._cell.config.limits
         command = limits.limit_step(self.tcp_pose(), target)
+        if self._path_checked_for is None or not np.array_equal(target, self._path_checked_for):
+            self._check_path_reachable(target)  # once per move, not at each of its steps
         q_new = ur10e.ik_closest(command, self._q)
         if q_new is None:
             p = np.round(command[:3, 3], 4).tolist()
@@ -163,12 +171,24 @@ class SimArm(Arm):
         clamped = not np.allclose(command, target, atol=1e-9)
         return MoveResult(T_base_tcp=reached, duration_s=duration, clamped=clamped)
 
+    def _check_path_reachable(self, target: FloatArray) -> None:
+        """As the UR adapter does, refuse a move that cannot end before taking its first step: every
+        capped waypoint of the straight TCP path needs an IK solution (the base's blind cylinder, the
+        reach)."""
+        for waypoint in plan_steps(self.tcp_pose(), target, self._cell.config.limits):
+            if not ur10e.inverse(waypoint, self._q):
+                p, end = np.round(waypoint[:3, 3], 4).tolist(), np.round(target[:3, 3], 4).tolist()
+                raise UnreachablePose(f"UR10e cannot reach TCP position {p} m on the way to the target {end} m "
+                                      f"with this orientation (reach {ur10e.REACH_M} m, joints within +-360 deg)")
+        self._path_checked_for = target.copy()
+
     def stop(self) -> None:
         self.stopped = True  # simulated moves complete instantly, so there is nothing in flight
 
     def set_joints(self, q: FloatArray) -> None:
         """Place the arm at joint angles q (rad) without a motion (a simulation reset)."""
         self._q = np.array(q, dtype=float).reshape(6)
+        self._path_checked_for = None
 
 
 class SimCamera(Camera):
@@ -633,7 +653,7 @@ class SimCell:
             raise ValueError(f"screw_id {screw_id} is not in this pack (0..{len(self.pack.screws) - 1})")
         return self.pack.screws[screw_id]
 
-    def _pose_usable(self, T_base_camera: FloatArray, target: FloatArray) -> bool:
+    def _pose_usable(self, T_base_camera: FloatArray, target: FloatArray, elbow_up: bool = False) -> bool:
         p = invert(T_base_camera)[:3, :3] @ target + invert(T_base_camera)[:3, 3]
         if p[2] <= 0.1:
             return False
@@ -645,9 +665,12 @@ class SimCell:
         T_tcp = T_base_camera @ invert(self.config.T_flange_camera)
         try:
             self.config.limits.check_position(T_tcp[:3, 3])
-            self._free_ik(T_tcp)
+            q = self._free_ik(T_tcp)
         except (UnsafeMotion, UnreachablePose, CollisionError):
             return False
+        if elbow_up:
+            shoulder, elbow, _ = ur10e.link_segments(q)[1]
+            return bool(elbow[2] - shoulder[2] >= START_MIN_ELBOW_RISE_M)
         return True
 
     def oblique_start_pose(self, screw_id: int, rng: np.random.Generator | int | None = None,
@@ -655,13 +678,15 @@ class SimCell:
                            standoff_m: tuple[float, float] = (0.3, 0.5), tries: int = 200) -> FloatArray:
         """A reachable, collision-free T_base_camera looking at a screw from 25-65 deg off its normal.
 
-        The optical axis passes through the screw's top centre at a range drawn from ``standoff_m`` (m).
+        The optical axis passes through the screw's top centre at a range drawn from ``standoff_m`` (m);
+        the arm holds it elbow-up (``START_MIN_ELBOW_RISE_M``).
         Raises UnreachablePose when no sample works.
         """
         gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         spec = self.spec(screw_id)
         lo, hi = (math.radians(a) for a in angle_range_deg)
-        return self._sample_view(spec, gen, lambda: float(gen.uniform(lo, hi)), standoff_m, tries, centred=True)
+        return self._sample_view(spec, gen, lambda: float(gen.uniform(lo, hi)), standoff_m, tries, centred=True,
+                                 elbow_up=True)
 
     def top_view_pose(self, screw_id: int, rng: np.random.Generator | int | None = None,
                       standoff_m: tuple[float, float] = (0.3, 0.55), max_tilt_deg: float = 6.0,
@@ -676,7 +701,7 @@ class SimCell:
         return self._sample_view(spec, gen, lambda: float(gen.uniform(0, tilt)), standoff_m, tries, centred=False)
 
     def _sample_view(self, spec: ScrewSpec, gen: np.random.Generator, angle: Any, standoff_m: tuple[float, float],
-                     tries: int, centred: bool) -> FloatArray:
+                     tries: int, centred: bool, elbow_up: bool = False) -> FloatArray:
         n = spec.axis_base / np.linalg.norm(spec.axis_base)
         helper = np.array([0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
         e1 = np.cross(n, helper)
@@ -702,7 +727,7 @@ class SimCell:
             y = np.cross(z, x)
             R = np.column_stack([x, y, z]) @ _rot_z(roll)
             T = make_transform(R, eye)
-            if self._pose_usable(T, spec.position_base_m):
+            if self._pose_usable(T, spec.position_base_m, elbow_up):
                 return T
         raise UnreachablePose(f"no reachable, collision-free view of screw {spec.screw_id} found in {tries} tries")
 
