@@ -113,7 +113,7 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
     p("--input-size", type=_input_side, default=None, metavar="PX",
       help="square network input, px, multiple of 32 (default: the checkpoint's training size)")
     p("--flip-tta", action="store_true",
-      help="also detect in the mirrored image, one NMS over both (as `run`, `map` and `experiment` do)")
+      help="also detect in the mirrored image, one NMS over both (as `run`, `demo` and `experiment` do by default)")
 
 
 def _input_side(text: str) -> int:

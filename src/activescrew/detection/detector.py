@@ -59,7 +59,7 @@ class Detector:
     official COCO weights); ``precision="bf16"`` runs the torch model under CPU bf16 autocast, and
     ``channels_last`` uses the NHWC memory format, ``fuse`` folds BatchNorm into the convs of a private
     copy (the three only for torch models). ``flip_tta`` also runs the mirrored image and keeps the
-    union of both passes' boxes through the same NMS (test-time augmentation; twice the network time).
+    union of both passes' boxes through the same NMS (test-time augmentation; about twice the network time).
     """
 
     def __init__(
