@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from activescrew.active.localize import FASTENER_HEAD_HEIGHT_RANGE_M
 from activescrew.perception.refine import BoxRefineConfig
 
 
@@ -29,7 +30,7 @@ class ActiveLoopConfig:
     target_fallbacks: int = 2  # when Otsu finds no screw in the chosen box, try this many next-nearest boxes
     # the first target's raised part must be this high above its plane, else the next-nearest box is
     # tried (within target_fallbacks), m; the whole-pack map's MapConfig filters observations alike
-    head_height_range_m: tuple[float, float] = (0.0015, 0.015)
+    head_height_range_m: tuple[float, float] = FASTENER_HEAD_HEIGHT_RANGE_M
     frame_retries: int = 3  # reads retried when a frame is missing or stale before aborting
     max_steps_per_move: int = 200  # safety-capped steps one move may take before it counts as unreachable
     screw_top_percentile: float = 90.0  # height percentile of the screw part taken as the head's top

@@ -30,6 +30,17 @@ class ScrewFit:
     head_height_points: int = 0  # screw-part depth points above the plane it was taken from
 
 
+# Height of a fastener's raised part above its surface, m: lower is a print, a hole or a flat part;
+# higher means the box sees something above the screw (a cable, a bar).
+FASTENER_HEAD_HEIGHT_RANGE_M = (0.0015, 0.015)
+
+
+def plausible_head_height(head_height_m: float, points: int, height_range_m: tuple[float, float]) -> bool:
+    """The raised part (m, above its plane) could be a fastener head; undecided, so plausible, when
+    no depth point (``points``) covers the head."""
+    return points == 0 or height_range_m[0] <= head_height_m <= height_range_m[1]
+
+
 def box_centre_ray(box_xyxy: ArrayLike, intrinsics: Intrinsics) -> FloatArray:
     """Unit-z ray [3] (z = 1) through the box centre, with the half-pixel shift of CONVENTIONS.md."""
     x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=float).reshape(4)

@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from activescrew.active.config import ActiveLoopConfig
-from activescrew.active.localize import ScrewFit, TooFewPoints, box_depth_m, fit_screw
+from activescrew.active.localize import ScrewFit, TooFewPoints, box_depth_m, fit_screw, plausible_head_height
 from activescrew.active.records import Detections2D, IterationRecord, LocalizedScrew, LoopResult
 from activescrew.geometry.plane import PlaneFitError
 from activescrew.geometry.transforms import (
@@ -244,9 +244,7 @@ class ActiveScrewDetector:
         return record
 
     def _plausible_head(self, fit: ScrewFit) -> bool:
-        """The raised part could be a fastener head (undecided, so plausible, without depth on it)."""
-        low, high = self.config.head_height_range_m
-        return fit.head_height_points == 0 or low <= fit.head_height_m <= high
+        return plausible_head_height(fit.head_height_m, fit.head_height_points, self.config.head_height_range_m)
 
     def _set_target(self, record: IterationRecord, target: int, fit: tuple[ScrewFit, int]) -> None:
         """Fill the record's target fields from the fit of box ``target``."""

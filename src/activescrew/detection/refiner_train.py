@@ -25,6 +25,7 @@ import torch
 from torch import Tensor, nn
 from torchvision.ops import box_iou
 
+from activescrew.detection.losses import elementwise_iou
 from activescrew.detection.refiner import (
     BoxRefinerNet,
     apply_offsets,
@@ -149,8 +150,8 @@ def evaluate_refiner(net: BoxRefinerNet, samples: dict[str, Tensor], batch_size:
         [net(samples["crops"][i : i + batch_size].float()) for i in range(0, n, batch_size)]
     )
     refined = apply_offsets(samples["boxes"], offsets, net.config.max_shift)
-    after = box_iou(refined, samples["truth"]).diagonal()
-    before = box_iou(samples["boxes"], samples["truth"]).diagonal()
+    after = elementwise_iou(refined, samples["truth"])  # [N], not the [N, N] matrix's diagonal
+    before = elementwise_iou(samples["boxes"], samples["truth"])
     return {
         "samples": n,
         "iou75_before": float((before >= 0.75).float().mean()),

@@ -19,7 +19,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from activescrew.active.config import ActiveLoopConfig
-from activescrew.active.localize import TooFewPoints, box_centre_ray, box_depth_m, fit_screw
+from activescrew.active.localize import (
+    FASTENER_HEAD_HEIGHT_RANGE_M,
+    TooFewPoints,
+    box_centre_ray,
+    box_depth_m,
+    fit_screw,
+    plausible_head_height,
+)
 from activescrew.active.loop import ActiveScrewDetector, BoxRefiner, ScrewDetector, as_detections
 from activescrew.active.records import LoopResult
 from activescrew.geometry.plane import PlaneFitError
@@ -65,9 +72,9 @@ class MapConfig:
     depth_check_m: float = 0.010  # estimates this far from the depth inside their box are unreliable, m
     # a box whose raised part (head height above the local plane) is lower than this is a print, a
     # hole or a flat part, not a fastener: it is not used, m
-    min_head_height_m: float = 0.0015
+    min_head_height_m: float = FASTENER_HEAD_HEIGHT_RANGE_M[0]
     # ...and one whose raised part is higher looks at something above the screw (a cable), m
-    max_head_height_m: float = 0.015
+    max_head_height_m: float = FASTENER_HEAD_HEIGHT_RANGE_M[1]
     retreat_m: float = 0.2  # a refused move first rises this far (at most to the start height), m
     depth_stride: int = 4  # keep every n-th depth pixel of each view for negative evidence
     turn_cost_m_per_rad: float = 0.2  # unscrewing order: cost of an approach-direction change, m/rad
@@ -459,9 +466,8 @@ class PackMapper:
 
     def _implausible_height(self, head_height_m: float, points: int) -> bool:
         """A raised part too flat or too tall for a fastener (only judged where depth covers the head)."""
-        if points == 0:
-            return False
-        return not self.config.min_head_height_m <= head_height_m <= self.config.max_head_height_m
+        limits = (self.config.min_head_height_m, self.config.max_head_height_m)
+        return not plausible_head_height(head_height_m, points, limits)
 
     def _capture_view(self, phase: str) -> int | None:
         """Capture, detect and localise every box of one view; returns its view id."""
