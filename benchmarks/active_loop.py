@@ -78,6 +78,8 @@ def main() -> None:
     print("| quantity | median / p90 | target |")
     print("|---|---|---|")
     print(f"| converged | {converged}/{len(rows)} | |")
+    partial = sum(r["outcome"] == "partially_aligned" for r in rows)
+    print(f"| partially aligned (aligned pose out of reach) | {partial}/{len(rows)} | |")
     print(f"| iterations (incl. the final check) | {stat([r['iterations'] for r in rows])} | <= 3 (median) |")
     print(f"| final angle error, truth (deg) | {stat([r['final_angle_error_deg'] for r in rows])} | < 1 |")
     position = stat([r["target_position_error_mm"] for r in rows])

@@ -5,8 +5,8 @@ from hypothesis import strategies as st
 
 from activescrew.active.config import ActiveLoopConfig
 from activescrew.active.loop import ActiveScrewDetector
-from activescrew.geometry.transforms import angle_between, rotation_angle
-from activescrew.hardware.interfaces import UnreachablePose
+from activescrew.geometry.transforms import angle_between, look_along, make_transform, rotation_angle
+from activescrew.hardware.interfaces import CollisionError, UnreachablePose
 from activescrew.hardware.safety import SafetyLimits
 from tests.active_fakes import FakeArm, FakeCamera, SceneDetector, oblique_setup
 
@@ -96,7 +96,8 @@ def test_move_refused_by_safety_limits_aborts_and_sends_nothing_more():
     # the start view is at y = -0.28 m, the aligned pose at y = 0: outside this workspace
     limits = SafetyLimits(workspace_min_m=(0.0, -0.5, 0.05), workspace_max_m=(1.0, -0.1, 1.0))
     scene, arm = oblique_setup(35.0, 45.0, limits=limits)
-    result = run_loop(scene, arm, limits=limits)
+    strict = ActiveLoopConfig(partial_alignment_fractions=(), refused_pose_rolls_deg=())
+    result = run_loop(scene, arm, limits=limits, config=strict)
     assert result.outcome == "unsafe_motion"
     assert "workspace" in result.message or "outside" in result.message
     assert arm.stops == 1
@@ -104,6 +105,45 @@ def test_move_refused_by_safety_limits_aborts_and_sends_nothing_more():
     assert sent <= 1  # the refused move raised before or at its first step
     for T in arm.commands:
         assert np.all(T[:3, 3] <= np.array(limits.workspace_max_m) + 1e-9)
+
+
+def test_an_aligned_pose_out_of_the_workspace_turns_part_of_the_way_and_post_detects_from_there():
+    limits = SafetyLimits(workspace_min_m=(0.0, -0.5, 0.05), workspace_max_m=(1.0, -0.1, 1.0))
+    scene, arm = oblique_setup(35.0, 45.0, limits=limits)
+    result = run_loop(scene, arm, limits=limits)
+    assert result.outcome == "partially_aligned", result.message
+    assert not result.converged and "off the normal" in result.message
+    fractions = [r.alignment_fraction for r in result.iterations if r.alignment_fraction is not None]
+    assert fractions and all(0 < f < 1 for f in fractions)
+    for T in arm.commands:
+        assert np.all(T[:3, 3] <= np.array(limits.workspace_max_m) + 1e-9)
+    # nearer the normal than at the start, and the post-detection localised screws from there
+    first, last = result.iterations[0].angle_error_deg, result.iterations[-1].angle_error_deg
+    truth_last = np.degrees(angle_between(result.post_T_base_camera[:3, 2], -scene.normal))
+    assert last < first - 10 and abs(truth_last - last) < 1.0
+    assert result.screws and result.post_frame is result.iterations[-1].frame
+    assert result.to_json()["iterations"][0]["alignment_fraction"] == fractions[0]
+
+
+def test_a_refused_aligned_pose_is_tried_with_the_camera_rolled_over():
+    # a vertical wall; the camera hangs 75 mm beside the flange (as on the cell's bracket), so with
+    # image up the flange is below the camera, and every aligned pose puts it below z = 0.30 m
+    limits = SafetyLimits(workspace_min_m=(-0.9, -0.9, 0.30))
+    scene, _ = oblique_setup(90.0, 40.0)
+    T_tcp_camera = make_transform(translation=[0.0, -0.075, 0.0])
+    direction = np.cos(np.radians(40)) * scene.normal + np.sin(np.radians(40)) * np.array([0.0, 0.0, 1.0])
+    T_start = look_along(direction, scene.point + 0.006 * scene.normal, 0.4, up_hint=[0, 0, 1.0])
+    outcomes = {}
+    for rolls in ((180.0,), ()):
+        arm = FakeArm(T_start @ np.linalg.inv(T_tcp_camera), limits, T_tcp_camera)
+        result = run_loop(scene, arm, limits=limits, config=ActiveLoopConfig(refused_pose_rolls_deg=rolls))
+        outcomes[rolls] = result.outcome
+        assert all(T[2, 3] >= 0.30 - 1e-9 for T in arm.commands)
+        if rolls:
+            assert result.outcome == "converged", result.message
+            # image down now points up: the flange is above the camera
+            assert T_start[2, 1] < -0.5 and result.post_T_base_camera[2, 1] > 0.9
+    assert outcomes[()] != "converged"
 
 
 class _ArmThatCannotReachFarX(FakeArm):
@@ -135,6 +175,42 @@ def test_a_refused_first_pose_aligns_with_the_next_nearest_screw_instead():
     result = run_loop(scene, arm)
     assert np.linalg.norm(run_target(result) - scene.screws[1]) < 0.015
     assert arm.commands
+
+
+def _in_the_obstacle(T):
+    return T[0, 3] > 0.475 and T[1, 3] > -0.05
+
+
+class _ArmThatCollidesNearTheFirstScrew(FakeArm):
+    """Refuses (CollisionError) the capped step that would enter a region above b_min: a collision
+    found only partway along the move over it (the start view is outside the region)."""
+
+    def move_to(self, T_base_tcp):
+        command = self.limits.limit_step(self._T, T_base_tcp)
+        if _in_the_obstacle(command):
+            raise CollisionError(f"move refused: wrist would touch the pack at {command[:3, 3].round(3)} m")
+        return super().move_to(T_base_tcp)
+
+
+def test_a_move_refused_midway_goes_back_and_tries_the_next_screw():
+    small_steps = SafetyLimits(max_step_translation_m=0.01)
+    for retrace, outcome in ((True, "converged"), (False, "collision")):
+        scene, fake = oblique_setup(0.0, 40.0, limits=small_steps)
+        start = fake.tcp_pose()
+        arm = _ArmThatCollidesNearTheFirstScrew(start, small_steps)
+        config = ActiveLoopConfig(
+            retrace_refused_moves=retrace, partial_alignment_fractions=(), refused_pose_rolls_deg=()
+        )
+        result = run_loop(scene, arm, config=config, limits=small_steps)
+        assert result.outcome == outcome, result.message
+        assert not any(_in_the_obstacle(T) for T in arm.commands)
+        if retrace:
+            # back at the start pose before the next-nearest screw's move
+            assert any(np.allclose(T, start, atol=1e-9) for T in arm.commands)
+            assert np.linalg.norm(run_target(result) - scene.screws[1]) < 0.015
+        else:
+            assert not np.allclose(arm.tcp_pose(), start)  # stopped where the refusal came
+            assert len(arm.commands) > 1
 
 
 @pytest.mark.parametrize(("tilt", "view"), [(0.0, 40.0), (35.0, 45.0)])
@@ -172,15 +248,20 @@ def test_standoff_below_the_safety_minimum_is_refused():
     assert arm.commands == []
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=16, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     tilt=st.floats(0.0, 60.0),
     view=st.floats(20.0, 60.0),
     standoff=st.floats(0.1, 0.6),
     seed=st.integers(0, 1000),
+    y_max=st.floats(-0.12, 0.9),
 )
-def test_no_command_outside_the_safety_limits(tilt, view, standoff, seed):
-    limits = SafetyLimits()
+def test_no_command_outside_the_safety_limits(tilt, view, standoff, seed, y_max):
+    # a workspace wall at y_max (the start view lies at y < -0.13 m) refuses some aligned poses, so the
+    # fallbacks, rolled-over and partial alignments are fuzzed as well
+    defaults = SafetyLimits()
+    limits = SafetyLimits(workspace_min_m=defaults.workspace_min_m,
+                          workspace_max_m=(defaults.workspace_max_m[0], y_max, defaults.workspace_max_m[2]))
     scene, arm = oblique_setup(tilt, view, seed=seed, limits=limits)
     run_loop(scene, arm, config=ActiveLoopConfig(standoff_m=standoff, max_iterations=3), limits=limits)
     previous = None
@@ -304,7 +385,13 @@ def test_report_labels_every_localised_post_detection_box():
 
 @pytest.mark.parametrize(
     "bad",
-    [{"standoff_m": 0.0}, {"max_iterations": 0}, {"target_fallbacks": -1}, {"head_height_range_m": (0.01, 0.005)}],
+    [
+        {"standoff_m": 0.0},
+        {"max_iterations": 0},
+        {"target_fallbacks": -1},
+        {"head_height_range_m": (0.01, 0.005)},
+        {"partial_alignment_fractions": (0.5, 1.0)},
+    ],
 )
 def test_config_rejects_values_that_cannot_work(bad):
     name = next(iter(bad))

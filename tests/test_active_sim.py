@@ -39,6 +39,46 @@ def test_a_run_that_stops_at_its_first_move_still_has_its_start_view_scored():
     assert episode.final_detections is None
 
 
+@pytest.mark.parametrize(
+    ("seed", "rolls", "outcome"),
+    [(11049, (180.0,), "converged"), (11049, (), "partially_aligned"), (11029, (180.0,), "partially_aligned")],
+)
+def test_a_wall_facing_the_robot_is_aligned_as_far_as_the_arm_reaches(seed, rolls, outcome):
+    from activescrew.active.config import ActiveLoopConfig
+
+    # development packs 11049 and 11029 start 28 and 48 deg off the wall nearest the robot's base:
+    # with the start roll no pose along the wall's normal at the standoff is reachable (the base's
+    # blind cylinder); on 11049 the camera rolled over reaches it
+    strict = ActiveLoopConfig(partial_alignment_fractions=(), refused_pose_rolls_deg=())
+    with SimCell(seed) as cell:
+        refused = run_episode(cell, SimTruthDetector(cell), seed, strict)
+    assert refused.result.outcome == "unreachable" and refused.final_detections is None
+    with SimCell(seed) as cell:
+        episode = run_episode(cell, SimTruthDetector(cell), seed, ActiveLoopConfig(refused_pose_rolls_deg=rolls))
+    assert episode.result.outcome == outcome, episode.result.message
+    start = episode.result.iterations[0].angle_error_deg
+    final = episode.truth["final_angle_error_deg"]
+    assert start > 20 and (final < 1.0 if outcome == "converged" else 1.0 < final < start / 2)
+    assert episode.truth["matched"] >= 1 and episode.final_detections is not None
+
+
+def test_a_first_move_that_collides_midway_goes_back_and_aligns_with_another_screw():
+    from activescrew.active.config import ActiveLoopConfig
+
+    # development pack 11155: the move over b_min brings the shoulder link into the table partway
+    outcomes = {}
+    for retrace in (True, False):
+        config = ActiveLoopConfig(
+            retrace_refused_moves=retrace, partial_alignment_fractions=(), refused_pose_rolls_deg=()
+        )
+        with SimCell(11155) as cell:
+            episode = run_episode(cell, SimTruthDetector(cell), 11155, config)
+        outcomes[retrace] = episode.result.outcome
+        if retrace:
+            assert episode.truth["final_angle_error_deg"] < 1.0
+    assert outcomes == {True: "converged", False: "collision"}
+
+
 def test_run_cli_writes_json_and_report(tmp_path):
     out = tmp_path / "run.json"
     code = main(

@@ -8,12 +8,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torchvision
 from torch import nn
 
 from activescrew.detection.checkpoint import load_checkpoint, save_checkpoint
 from activescrew.detection.detector import DetectionResult, Detector, OnnxModel
 from activescrew.detection.models import build_model
-from activescrew.detection.postprocess import boxes_to_input, boxes_to_original, letterbox, postprocess
+from activescrew.detection.postprocess import (
+    boxes_to_input,
+    boxes_to_original,
+    letterbox,
+    per_class_nms,
+    postprocess,
+)
 
 torch.set_num_threads(1)
 
@@ -49,6 +56,32 @@ def test_postprocess_threshold_nms_and_order() -> None:
     # A score exactly at the threshold is kept; non-overlapping boxes of one class all survive.
     (low,) = postprocess(out, conf_threshold=0.2, nms_iou=0.45)
     assert len(low["scores"]) == 4
+
+
+def test_postprocess_suppresses_duplicates_beside_a_huge_low_score_box() -> None:
+    # at an evaluation threshold some anchor's box can be ~1e9 px wide; duplicates of the other class
+    # must still be suppressed (torchvision's one-call batched_nms loses them in float32), and a box
+    # that overflowed to inf is dropped
+    duplicates = [row(300 + 0.5 * i, 200, 24, 24, 0.9 - 0.01 * i, [0.0, 0.9]) for i in range(6)]
+    out = torch.tensor([[row(100, 100, 4e9, 4e9, 0.05, [0.9, 0.0]), row(50, 50, float("inf"), 8, 0.9, [0.9, 0.0]),
+                         *duplicates]])
+    (det,) = postprocess(out, conf_threshold=0.001, nms_iou=0.45)
+    assert det["labels"].tolist() == [1, 0]
+    assert det["scores"][0].item() == pytest.approx(0.81)
+    assert torch.isfinite(det["boxes"]).all()
+    (reference,) = postprocess(out[:, 2:], conf_threshold=0.25, nms_iou=0.45)
+    torch.testing.assert_close(det["boxes"][:1], reference["boxes"])
+
+
+def test_per_class_nms_equals_batched_nms_on_ordinary_boxes() -> None:
+    gen = torch.Generator().manual_seed(0)
+    xy = torch.rand(200, 2, generator=gen) * 400
+    boxes = torch.cat([xy, xy + 10 + torch.rand(200, 2, generator=gen) * 40], dim=1)
+    scores = torch.rand(200, generator=gen)
+    labels = torch.randint(0, 3, (200,), generator=gen)
+    expected = torchvision.ops.batched_nms(boxes, scores, labels, 0.5)
+    assert per_class_nms(boxes, scores, labels, 0.5).tolist() == expected.tolist()
+    assert per_class_nms(boxes[:0], scores[:0], labels[:0], 0.5).shape == (0,)
 
 
 def test_postprocess_empty_batch_items_and_bad_shape() -> None:

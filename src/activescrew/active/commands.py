@@ -237,7 +237,7 @@ def _run_sim(args: argparse.Namespace, report: str | None, json_out: str | None,
     print(f"simulated pack seed {args.seed}: {episode.result.message}")
     print_table(summary["table"])
     _write_outputs(summary, episode.result, json_out, report, title)
-    return 0 if episode.result.outcome in ("converged", "not_converged") else 1
+    return 0 if episode.result.post_detected else 1
 
 
 def run_run(args: argparse.Namespace) -> int:
@@ -270,7 +270,7 @@ def _run_real(args: argparse.Namespace) -> int:
     print(f"real cell: {result.message}")
     print_table(summary["table"])
     _write_outputs(summary, result, args.json_out, args.report, "Active screw detection, real cell")
-    return 0 if result.outcome in ("converged", "not_converged") else 1
+    return 0 if result.post_detected else 1
 
 
 def run_demo(args: argparse.Namespace) -> int:

@@ -31,6 +31,18 @@ class ActiveLoopConfig:
     # the first target's raised part must be this high above its plane, else the next-nearest box is
     # tried (within target_fallbacks), m; the whole-pack map's MapConfig filters observations alike
     head_height_range_m: tuple[float, float] = FASTENER_HEAD_HEIGHT_RANGE_M
+    # when the arm refuses the aligned pose before moving (out of reach, outside the safety envelope),
+    # turn the camera only this fraction of the way from its line of sight to the normal, the first
+    # fraction the arm accepts; the loop then reports partially_aligned unless a later move aligns; ()
+    # turns it off (the refusal aborts)
+    partial_alignment_fractions: tuple[float, ...] = (0.75, 0.5, 0.25)
+    # rolls about the optical axis tried, after the current roll, for a refused aligned pose and then
+    # for each partial one: the camera sits beside the flange, so a roll moves the flange (above the
+    # camera instead of below it near the table), deg; () keeps the roll
+    refused_pose_rolls_deg: tuple[float, ...] = (180.0,)
+    # a move the arm refuses midway (a collision or the envelope ahead) goes back along its path to
+    # where it began, so that another box or a partial alignment can be tried from there
+    retrace_refused_moves: bool = True
     frame_retries: int = 3  # reads retried when a frame is missing or stale before aborting
     max_steps_per_move: int = 200  # safety-capped steps one move may take before it counts as unreachable
     screw_top_percentile: float = 90.0  # height percentile of the screw part taken as the head's top
@@ -50,6 +62,10 @@ class ActiveLoopConfig:
         if not 0 <= self.head_height_range_m[0] < self.head_height_range_m[1]:
             raise ValueError(
                 f"head_height_range_m must be (low, high) with 0 <= low < high, got {self.head_height_range_m}"
+            )
+        if not all(0.0 < f < 1.0 for f in self.partial_alignment_fractions):
+            raise ValueError(
+                f"partial_alignment_fractions must lie strictly between 0 and 1, got {self.partial_alignment_fractions}"
             )
         if self.angle_tolerance_deg <= 0 or self.centre_tolerance_px <= 0:
             raise ValueError("angle_tolerance_deg and centre_tolerance_px must be positive")

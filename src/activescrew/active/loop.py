@@ -21,6 +21,7 @@ from activescrew.geometry.transforms import (
     look_along,
     make_transform,
     rotate_vectors,
+    rotation_from_rotvec,
     transform_points,
 )
 from activescrew.hardware.interfaces import (
@@ -151,16 +152,42 @@ class ActiveScrewDetector:
                     if self.on_iteration:
                         self.on_iteration(record)
                     return self._post_detect("converged", "aligned within tolerance", iterations, record)
-                if previous_target is None:
-                    self._move_over_nearest_reachable(record)
-                else:
-                    self._move_over_target(record)
+                before = self._camera_pose()
+                try:
+                    if previous_target is None:
+                        self._move_over_nearest_reachable(record)
+                    else:
+                        self._move_over_target(record)
+                    record.alignment_fraction = 1.0
+                except _Abort as refusal:
+                    if not self._refused_in_place(refusal, before):
+                        raise
+                    if not self._move_partially(record):
+                        if not self._partially_aligned(iterations[:-1]):
+                            raise
+                        # the arm is as near the aligned pose as it goes: post-detect from here
+                        if self.on_iteration:
+                            self.on_iteration(record)
+                        return self._post_detect(
+                            "partially_aligned",
+                            f"{record.angle_error_deg:.1f} deg off the normal; nearer poses refused: {refusal.message}",
+                            iterations,
+                            record,
+                        )
                 previous_target = record.target_position_base_m
                 if self.on_iteration:
                     self.on_iteration(record)
             # not converged: localise from the view the last move reached
             final = self._observe(cfg.max_iterations, previous_target, for_post=True)
             iterations.append(final)
+            if self._partially_aligned(iterations[:-1]):
+                return self._post_detect(
+                    "partially_aligned",
+                    f"the aligned pose is out of reach; {final.angle_error_deg:.1f} deg off the normal after "
+                    f"{cfg.max_iterations} iterations",
+                    iterations,
+                    final,
+                )
             return self._post_detect(
                 "not_converged",
                 f"angle/centre still outside tolerance after {cfg.max_iterations} iterations",
@@ -243,6 +270,74 @@ class ActiveScrewDetector:
         record.timings_ms["perception"] = 1000 * (time.perf_counter() - t0)
         return record
 
+    def _camera_pose(self) -> FloatArray:
+        try:
+            return np.asarray(self.arm.camera_pose(), dtype=float)
+        except ArmError as exc:
+            raise _Abort("arm_failed", f"cannot read the arm pose: {exc}") from None
+
+    def _refused_in_place(self, refusal: _Abort, before: FloatArray) -> bool:
+        """True when the arm refused a move (safety, reach, collision) and has not moved."""
+        refused = refusal.outcome in ("unsafe_motion", "unreachable", "collision")
+        return refused and bool(np.allclose(self._camera_pose(), before, atol=1e-6))
+
+    @staticmethod
+    def _partially_aligned(iterations: list[IterationRecord]) -> bool:
+        """True when the last move of these iterations turned only part of the way."""
+        last = iterations[-1].alignment_fraction if iterations else None
+        return last is not None and last < 1.0
+
+    def _move_partially(self, record: IterationRecord) -> bool:
+        """After the arm refused the aligned pose in place: the aligned pose with the camera turned
+        about its axis (``config.refused_pose_rolls_deg``; the camera sits beside the flange, so a roll
+        moves the flange, for example above the camera instead of below it), then the camera turned
+        about the target only a fraction of the way from its line of sight to -normal
+        (``config.partial_alignment_fractions``) with the current roll and then with those rolls; the
+        first pose the arm accepts. False when it accepts none (nothing moved)."""
+        assert record.normal_base is not None and record.target_position_base_m is not None
+        assert record.plane is not None
+        cfg = self.config
+        target = record.target_position_base_m
+        sight = target - record.T_base_camera[:3, 3]
+        sight = sight / np.linalg.norm(sight)
+        aligned = -record.normal_base / np.linalg.norm(record.normal_base)
+        axis = np.cross(sight, aligned)
+        angle = angle_between(sight, aligned)
+        if np.linalg.norm(axis) < 1e-9:
+            axis, angle = np.zeros(3), 0.0  # already looking along the normal: only rolls are left
+        else:
+            axis = axis / np.linalg.norm(axis)
+        up_hint = -record.T_base_camera[:3, 1]
+        rolls = [0.0, *cfg.refused_pose_rolls_deg]
+        options = [(1.0, r) for r in rolls[1:]]
+        options += [(f, r) for r in rolls for f in cfg.partial_alignment_fractions if angle > 0]
+        plane_point_base = transform_points(record.T_base_camera, record.plane.point)
+        for fraction, roll_deg in options:
+            direction = rotation_from_rotvec(axis * (fraction * angle)) @ sight
+            hint = rotation_from_rotvec(direction * np.radians(roll_deg)) @ up_hint
+            T_target = look_along(-direction, target, cfg.standoff_m, hint)
+            try:
+                check_standoff(T_target, plane_point_base, record.normal_base, self.limits)
+            except UnsafeMotion:
+                continue
+            before = self._camera_pose()
+            t0 = time.perf_counter()
+            try:
+                move_s, steps = self._move_camera(T_target)
+            except _Abort as exc:
+                if self._refused_in_place(exc, before):
+                    continue
+                raise
+            record.T_base_camera_target = T_target
+            record.alignment_fraction = fraction
+            record.move_s += move_s
+            record.move_steps = steps
+            record.timings_ms["move"] = 1000 * (time.perf_counter() - t0)
+            log.info("aligned pose refused; turned %.0f %% of the way (%.1f deg), rolled %.0f deg",
+                     100 * fraction, np.degrees(fraction * angle), roll_deg)
+            return True
+        return False
+
     def _plausible_head(self, fit: ScrewFit) -> bool:
         return plausible_head_height(fit.head_height_m, fit.head_height_points, self.config.head_height_range_m)
 
@@ -267,18 +362,21 @@ class ActiveScrewDetector:
         safety envelope, unreachable, in collision), align with the next-nearest box instead, at most
         ``target_fallbacks`` times. Nothing is sent for a refused pose."""
         cfg = self.config
-        tried = {record.target_index}
+        first = record.target_index
+        assert first is not None
+        tried = {first}
         order: list[int] | None = None
         for attempt in range(cfg.target_fallbacks + 1):
-            before = self.arm.camera_pose()
+            before = self._camera_pose()
             try:
                 self._move_over_target(record)
                 return
             except _Abort as exc:
-                refused = exc.outcome in ("unsafe_motion", "unreachable", "collision")
-                if not refused or attempt >= cfg.target_fallbacks or not np.allclose(self.arm.camera_pose(), before):
+                if not self._refused_in_place(exc, before):
                     raise
                 refusal = exc
+            if attempt >= cfg.target_fallbacks:
+                break
             if order is None:  # only a refusal needs it
                 order = self._nearest_order(record.frame, record.detections)
             for candidate in (i for i in order if i not in tried):
@@ -294,7 +392,12 @@ class ActiveScrewDetector:
                 self._set_target(record, candidate, fit)
                 break
             else:
-                raise refusal
+                break
+        if record.target_index != first:
+            # every box refused: b_min stays the target (of a partial alignment, or of the abort)
+            self._set_target(record, first, self._fit_target(record.frame, record.detections.boxes_xyxy[first],
+                                                             record.index))
+        raise refusal
 
     def _choose_target(
         self,
@@ -388,22 +491,38 @@ class ActiveScrewDetector:
     def _move_camera(self, T_base_camera_target: FloatArray) -> tuple[float, int]:
         """Move the camera through the arm's safety-capped steps until it arrives; returns (s, steps)."""
         T_base_tcp = T_base_camera_target @ invert(self.arm.T_tcp_camera)
-        total = 0.0
+        total, steps_taken = 0.0, 0
         try:
+            T_start_tcp = self.arm.tcp_pose()
             for step in range(1, self.config.max_steps_per_move + 1):
                 result = self.arm.move_to(T_base_tcp)
                 total += result.duration_s
+                steps_taken = step
                 if not result.clamped:
                     return total, step
-        except UnsafeMotion as exc:
-            raise _Abort("unsafe_motion", f"move refused by the safety envelope: {exc}") from None
-        except CollisionError as exc:
-            raise _Abort("collision", str(exc)) from None
-        except UnreachablePose as exc:
-            raise _Abort("unreachable", str(exc)) from None
+        except (UnsafeMotion, CollisionError, UnreachablePose) as exc:
+            outcome = (
+                "unsafe_motion" if isinstance(exc, UnsafeMotion)
+                else "collision" if isinstance(exc, CollisionError) else "unreachable"
+            )
+            message = f"move refused by the safety envelope: {exc}" if outcome == "unsafe_motion" else str(exc)
+            if steps_taken and self.config.retrace_refused_moves:
+                message += self._retrace(T_start_tcp)
+            raise _Abort(outcome, message) from None
         except ArmError as exc:
             raise _Abort("arm_failed", str(exc)) from None
         raise _Abort("unreachable", f"the arm did not arrive within {self.config.max_steps_per_move} capped steps")
+
+    def _retrace(self, T_start_tcp: FloatArray) -> str:
+        """Back along the path just taken to where a refused move began (that path was checked step by
+        step on the way); what happened, for the refusal's message. Exceptions stay inside."""
+        try:
+            for _ in range(self.config.max_steps_per_move):
+                if not self.arm.move_to(T_start_tcp).clamped:
+                    return " (moved back to where the move began)"
+        except (ArmError, UnsafeMotion) as exc:
+            return f" (moving back to where the move began failed: {exc})"
+        return " (moving back to where the move began did not arrive)"
 
     def _post_detect(
         self, outcome: str, message: str, iterations: list[IterationRecord], record: IterationRecord

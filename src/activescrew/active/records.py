@@ -17,6 +17,7 @@ FloatArray = NDArray[np.float64]
 OUTCOMES = (
     "converged",  # aligned within tolerance; post-detection done
     "not_converged",  # max_iterations reached; post-detection done on the last view
+    "partially_aligned",  # the aligned pose is out of the arm's reach; post-detection from the nearest it reached
     "no_screws",  # nothing detected, also after backing off
     "too_few_background_points",  # the crop has too little valid depth around the screw, also widened
     "plane_fit_failed",  # RANSAC found no plane in the background points
@@ -88,6 +89,9 @@ class IterationRecord:
     angle_error_deg: float | None = None  # optical axis vs -normal: the loop's own estimate, deg
     centre_error_px: float | None = None  # target box centre to principal point, px
     T_base_camera_target: FloatArray | None = None  # the pose the loop asked for next
+    # how far that move turned toward the aligned pose: 1 all the way, < 1 when the arm refused the
+    # aligned pose (config.partial_alignment_fractions); None when no move followed
+    alignment_fraction: float | None = None
     move_s: float = 0.0  # simulated or measured motion time, s
     move_steps: int = 0  # safety-capped steps the move took
     timings_ms: dict[str, float] = field(default_factory=dict)  # capture, detect, perception, move
@@ -104,6 +108,7 @@ class IterationRecord:
             "background_points": 0 if self.background_points_camera is None else len(self.background_points_camera),
             "detections": len(self.detections),
             "margin_px": self.margin_px,
+            "alignment_fraction": self.alignment_fraction,
             "move_s": round(self.move_s, 3),
             "ms": round(sum(v for k, v in self.timings_ms.items() if k != "move"), 2),
             "timings_ms": {k: round(v, 2) for k, v in self.timings_ms.items()},
@@ -126,6 +131,11 @@ class LoopResult:
     @property
     def converged(self) -> bool:
         return self.outcome == "converged"
+
+    @property
+    def post_detected(self) -> bool:
+        """True when the run got as far as post-detection (converged, not_converged, partially_aligned)."""
+        return self.post_frame is not None
 
     def to_json(self) -> dict[str, Any]:
         return {

@@ -77,6 +77,23 @@ def boxes_to_original(
     return out
 
 
+def per_class_nms(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor, iou: float) -> torch.Tensor:
+    """Indices kept by NMS within each class, by decreasing score (``torchvision.ops.batched_nms``'s
+    result, one ``nms`` per class).
+
+    ``batched_nms`` itself shifts each class's boxes by a multiple of the largest coordinate; at a low
+    confidence threshold some anchor's box is ~1e9 px wide, and in float32 the shift then rounds the
+    other classes' boxes to a grid of hundreds of pixels, so their duplicates are no longer suppressed
+    (measured: 45 boxes above 0.25 at threshold 0.001 where 0.25 gives 15).
+    """
+    kept = [ids[torchvision.ops.nms(boxes[ids], scores[ids], iou)] for ids in
+            (torch.nonzero(labels == c).flatten() for c in torch.unique(labels))]
+    if not kept:
+        return torch.zeros(0, dtype=torch.int64, device=boxes.device)
+    idx = torch.cat(kept)
+    return idx[torch.argsort(scores[idx], descending=True, stable=True)]
+
+
 def postprocess(
     outputs: torch.Tensor,
     conf_threshold: float = 0.25,
@@ -101,12 +118,13 @@ def postprocess(
     score_all = outputs[..., 4] * cls_score
     results: list[Detections] = []
     for b in range(outputs.shape[0]):
-        keep = score_all[b] >= conf_threshold
+        # an anchor whose exp() overflowed has no box; it is no detection either
+        keep = (score_all[b] >= conf_threshold) & torch.isfinite(boxes_all[b]).all(dim=-1)
         boxes, scores, labels = boxes_all[b][keep], score_all[b][keep], cls_label[b][keep]
         if class_agnostic:
             idx = torchvision.ops.nms(boxes, scores, nms_iou)
         else:
-            idx = torchvision.ops.batched_nms(boxes, scores, labels, nms_iou)
+            idx = per_class_nms(boxes, scores, labels, nms_iou)
         idx = idx[:max_detections]
         results.append(Detections(boxes=boxes[idx], scores=scores[idx], labels=labels[idx].long()))
     return results
