@@ -107,7 +107,7 @@ def test_move_refused_by_safety_limits_aborts_and_sends_nothing_more():
         assert np.all(T[:3, 3] <= np.array(limits.workspace_max_m) + 1e-9)
 
 
-def test_an_aligned_pose_out_of_the_workspace_turns_part_of_the_way_and_post_detects_from_there():
+def test_an_aligned_pose_out_of_the_workspace_turns_part_of_the_way_and_post_detects_from_there(tmp_path):
     limits = SafetyLimits(workspace_min_m=(0.0, -0.5, 0.05), workspace_max_m=(1.0, -0.1, 1.0))
     scene, arm = oblique_setup(35.0, 45.0, limits=limits)
     result = run_loop(scene, arm, limits=limits)
@@ -123,6 +123,12 @@ def test_an_aligned_pose_out_of_the_workspace_turns_part_of_the_way_and_post_det
     assert last < first - 10 and abs(truth_last - last) < 1.0
     assert result.screws and result.post_frame is result.iterations[-1].frame
     assert result.to_json()["iterations"][0]["alignment_fraction"] == fractions[0]
+    # the report says why the views stop short of the normal
+    from activescrew.active.commands import summarise
+    from activescrew.active.report import write_report
+
+    html = write_report(result, tmp_path, summarise(result, None, "scene double")).read_text()
+    assert "partially_aligned" in html and f"turned {100 * fractions[0]:.0f} % of the way" in html
 
 
 def test_a_refused_aligned_pose_is_tried_with_the_camera_rolled_over():

@@ -108,6 +108,17 @@ def test_run_cli_writes_json_and_report(tmp_path):
         assert image in html and (tmp_path / "r" / image).stat().st_size > 1000
 
 
+def test_run_cli_exits_0_for_a_partial_alignment_and_1_when_told_to_abort_instead(tmp_path):
+    outcomes = {}
+    for extra in ((), ("--no-partial-alignment",)):
+        out = tmp_path / f"run{len(extra)}.json"
+        code = main(["run", "--sim", "--seed", "11029", "--truth-detector", "--json", str(out), *extra])
+        doc = json.loads(out.read_text())
+        outcomes[extra] = (code, doc["outcome"], doc["converged"])
+    assert outcomes[()] == (0, "partially_aligned", False)
+    assert outcomes[("--no-partial-alignment",)] == (1, "unreachable", False)
+
+
 def _experiment(tmp_path, *extra):
     out = tmp_path / "table2.json"
     code = main(["experiment", "active-vs-static", "--scenes", "2", "--seed", "10000", "--json", str(out), *extra])

@@ -47,6 +47,11 @@ def _add_loop_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--standoff-m", type=float, default=0.30, help="camera-to-screw distance when aligned (0.30)")
     parser.add_argument("--angle-tol-deg", type=float, default=1.0, help="alignment tolerance, deg (1.0)")
     parser.add_argument("--max-iterations", type=int, default=5, help="alignment iterations before giving up (5)")
+    parser.add_argument(
+        "--no-partial-alignment", action="store_true",
+        help="when the arm refuses the aligned pose, abort instead of trying it rolled over and then "
+             "part of the way (outcome partially_aligned)",
+    )
     add_box_refiner_options(parser)
 
 
@@ -100,6 +105,7 @@ def _loop_config(args: argparse.Namespace) -> Any:
         angle_tolerance_deg=args.angle_tol_deg,
         max_iterations=args.max_iterations,
         refine_boxes=not args.no_box_refinement,
+        **({"partial_alignment_fractions": (), "refused_pose_rolls_deg": ()} if args.no_partial_alignment else {}),
     )
 
 

@@ -183,7 +183,10 @@ def write_report(
         for it in result.iterations:
             name = _save(out / f"view_{it.index}.png", draw_detections(it.frame.rgb, it))
             angle = "n/a" if it.angle_error_deg is None else f"{it.angle_error_deg:.2f} deg"
-            views.append(img(name, f"iteration {it.index}: angle error {angle}", 420))
+            caption = f"iteration {it.index}: angle error {angle}"
+            if it.alignment_fraction is not None and it.alignment_fraction < 1.0:
+                caption += f"; aligned pose out of reach, then turned {100 * it.alignment_fraction:.0f} % of the way"
+            views.append(img(name, caption, 420))
         sections.append("<h2>7. Views during alignment</h2><div class=row>" + "".join(views) + "</div>")
         sections.append("<h2>Convergence</h2>" + img(_convergence_plot(result, out / "convergence.png", truth), ""))
     if result.post_frame is not None and result.iterations:
