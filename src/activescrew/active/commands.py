@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -100,13 +101,15 @@ def configure_experiment(parser: argparse.ArgumentParser) -> None:
 def _loop_config(args: argparse.Namespace) -> Any:
     from activescrew.active.config import ActiveLoopConfig
 
-    return ActiveLoopConfig(
+    config = ActiveLoopConfig(
         standoff_m=args.standoff_m,
         angle_tolerance_deg=args.angle_tol_deg,
         max_iterations=args.max_iterations,
         refine_boxes=not args.no_box_refinement,
-        **({"partial_alignment_fractions": (), "refused_pose_rolls_deg": ()} if args.no_partial_alignment else {}),
     )
+    if args.no_partial_alignment:
+        config = replace(config, partial_alignment_fractions=(), refused_pose_rolls_deg=())
+    return config
 
 
 def load_box_refiner(args: argparse.Namespace) -> tuple[Any, str]:
