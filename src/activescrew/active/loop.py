@@ -107,7 +107,9 @@ class ActiveScrewDetector:
     """Aligns the eye-in-hand camera with the nearest screw's surface normal, then localises every screw.
 
     ``run()`` never raises for the failures the loop knows (see records.OUTCOMES); after any abort it
-    commands no further motion. ``on_iteration`` is called with each finished IterationRecord.
+    commands no further motion (a move refused midway is first taken back along its path,
+    ``config.retrace_refused_moves``, and the alternatives are tried from there). ``on_iteration``
+    is called with each finished IterationRecord.
     ``box_refiner`` (a trained network, ``activescrew.detection.refiner``) tightens the
     post-detection boxes; without one, ``config.box_refinement``'s depth rule does.
     """
@@ -162,7 +164,7 @@ class ActiveScrewDetector:
                 except _Abort as refusal:
                     if not self._refused_in_place(refusal, before):
                         raise
-                    if not self._move_partially(record):
+                    if not self._move_as_near_as_reachable(record):
                         if not self._partially_aligned(iterations[:-1]):
                             raise
                         # the arm is as near the aligned pose as it goes: post-detect from here
@@ -287,7 +289,7 @@ class ActiveScrewDetector:
         last = iterations[-1].alignment_fraction if iterations else None
         return last is not None and last < 1.0
 
-    def _move_partially(self, record: IterationRecord) -> bool:
+    def _move_as_near_as_reachable(self, record: IterationRecord) -> bool:
         """After the arm refused the aligned pose in place: the aligned pose with the camera turned
         about its axis (``config.refused_pose_rolls_deg``; the camera sits beside the flange, so a roll
         moves the flange, for example above the camera instead of below it), then the camera turned
