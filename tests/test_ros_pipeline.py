@@ -48,3 +48,23 @@ def test_annotate_draws_boxes_on_a_copy():
     # box edges: pixel columns 10..29 are inside [10, 30), so the outline runs along column 10 and 29
     assert out[20, 10].any() and out[20, 29].any() and not out[20, 20].any()
     assert tuple(out[30, 50]) == (160, 160, 160)  # not localised: grey
+
+
+def test_ros_command_builds_the_detector_with_flip_tta_only_when_asked(monkeypatch):
+    import pytest
+
+    pytest.importorskip("rclpy")
+    import activescrew.ros.node as node
+    from activescrew.cli import main
+
+    built = []
+
+    def fake_spin(detector, ros_args=None):
+        built.append(detector)
+        return 0
+
+    monkeypatch.setattr(node, "spin", fake_spin)
+    monkeypatch.setattr(node, "ros_environment_defaults", lambda: None)  # no ROS environment is touched
+    assert main(["ros"]) == 0
+    assert main(["ros", "--flip-tta"]) == 0
+    assert [d.flip_tta for d in built] == [False, True]

@@ -22,6 +22,11 @@ def configure_ros(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--conf-threshold", type=float, default=0.25, help="minimum detection score (default 0.25)"
     )
+    parser.add_argument(
+        "--flip-tta", action=argparse.BooleanOptionalAction, default=False,
+        help="also detect in the mirrored image, one NMS over both (about twice the network time; "
+             "off by default, as for `activescrew map`)",
+    )
 
 
 def run_ros(args: argparse.Namespace) -> int:
@@ -53,7 +58,7 @@ def run_ros(args: argparse.Namespace) -> int:
     from activescrew.ros.node import spin
 
     try:
-        detector = Detector.from_checkpoint(weights, conf_threshold=args.conf_threshold)
+        detector = Detector.from_checkpoint(weights, conf_threshold=args.conf_threshold, flip_tta=args.flip_tta)
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: --weights {weights}: {exc}", file=sys.stderr)
         return 2
