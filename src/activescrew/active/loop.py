@@ -313,28 +313,18 @@ class ActiveScrewDetector:
         rolls = [0.0, *cfg.refused_pose_rolls_deg]
         options = [(1.0, r) for r in rolls[1:]]
         options += [(f, r) for r in rolls for f in cfg.partial_alignment_fractions if angle > 0]
-        plane_point_base = transform_points(record.T_base_camera, record.plane.point)
         for fraction, roll_deg in options:
             direction = rotation_from_rotvec(axis * (fraction * angle)) @ sight
             hint = rotation_from_rotvec(direction * np.radians(roll_deg)) @ up_hint
             T_target = look_along(-direction, target, cfg.standoff_m, hint)
-            try:
-                check_standoff(T_target, plane_point_base, record.normal_base, self.limits)
-            except UnsafeMotion:
-                continue
             before = self._camera_pose()
-            t0 = time.perf_counter()
             try:
-                move_s, steps = self._move_camera(T_target)
+                self._move_record_camera(record, T_target)
             except _Abort as exc:
                 if self._refused_in_place(exc, before):
                     continue
                 raise
-            record.T_base_camera_target = T_target
             record.alignment_fraction = fraction
-            record.move_s += move_s
-            record.move_steps = steps
-            record.timings_ms["move"] = 1000 * (time.perf_counter() - t0)
             log.info("aligned pose refused; turned %.0f %% of the way (%.1f deg), rolled %.0f deg",
                      100 * fraction, np.degrees(fraction * angle), roll_deg)
             return True
@@ -478,6 +468,12 @@ class ActiveScrewDetector:
         assert record.plane is not None
         up_hint = -record.T_base_camera[:3, 1]  # keep the current roll: image up stays where it is
         T_target = look_along(record.normal_base, record.target_position_base_m, self.config.standoff_m, up_hint)
+        self._move_record_camera(record, T_target)
+
+    def _move_record_camera(self, record: IterationRecord, T_target: FloatArray) -> None:
+        """Check ``T_target`` (T_base_camera) against the minimum standoff from the record's plane, move
+        there and note the move in the record."""
+        assert record.plane is not None and record.normal_base is not None
         record.T_base_camera_target = T_target
         plane_point_base = transform_points(record.T_base_camera, record.plane.point)
         try:
