@@ -87,19 +87,22 @@ def rotation_from_rotvec(rotvec: ArrayLike) -> FloatArray:
 def rotvec_from_rotation(R: ArrayLike) -> FloatArray:
     """3x3 rotation matrix to rotation vector (rad), angle in [0, pi]; stable near 0 and pi."""
     M = np.asarray(R, dtype=float)
-    cos_theta = np.clip((np.trace(M) - 1.0) / 2.0, -1.0, 1.0)
-    theta = float(np.arccos(cos_theta))
+    w = np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])  # 2 sin(theta) axis
+    cos_theta = float(np.clip((np.trace(M) - 1.0) / 2.0, -1.0, 1.0))
+    # atan2, not arccos: near pi, sin(theta) from an arccos angle is off by ~1e-8 relative
+    theta = float(np.arctan2(np.linalg.norm(w) / 2.0, cos_theta))
     if theta < 1e-7:
-        return np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]]) / 2.0
+        return w / 2.0
     if np.pi - theta < 1e-4:
-        # Near pi the antisymmetric part vanishes; take the axis from the symmetric part.
-        B = (M + np.eye(3)) / 2.0
-        i = int(np.argmax(np.diag(B)))
-        axis = B[:, i] / np.sqrt(max(B[i, i], 1e-300))
-        axis /= np.linalg.norm(axis)
+        # Near pi the antisymmetric part vanishes: the axis comes from the symmetric part,
+        # (M + M^T) / 2 = cos(theta) I + (1 - cos(theta)) k k^T, and only its sign from w.
+        kk = ((M + M.T) / 2.0 - cos_theta * np.eye(3)) / (1.0 - cos_theta)
+        i = int(np.argmax(np.diag(kk)))
+        axis = kk[:, i] / np.linalg.norm(kk[:, i])
+        if float(axis @ w) < 0.0:
+            axis = -axis
         return axis * theta
-    w = np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
-    return w / (2.0 * np.sin(theta)) * theta
+    return w / np.linalg.norm(w) * theta
 
 
 def pose_from_ur(pose_vector: ArrayLike) -> FloatArray:
