@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from activescrew.geometry.transforms import (
@@ -22,6 +22,8 @@ vec3 = st.lists(st.floats(-3.0, 3.0, allow_nan=False), min_size=3, max_size=3)
 
 @settings(max_examples=200, deadline=None)
 @given(vec3)
+@example([0.0, 2.0, 2.4227095114505275])  # 1e-5 below pi: found by CI, 1e-5 off before the fix
+@example([1.24335909, -1.35834636, 2.54517768])  # just over 1e-4 below pi: arccos lost 1e-7 here
 def test_rotvec_round_trip(rv):
     R = rotation_from_rotvec(rv)
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
