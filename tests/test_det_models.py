@@ -198,3 +198,82 @@ def test_channels_last_gives_the_same_outputs() -> None:
     # Batch-statistics BN at random init amplifies rounding differences: a looser tolerance in train mode.
     torch.testing.assert_close(ho_cl.boxes_cxcywh, ho.boxes_cxcywh, rtol=1e-2, atol=1e-2)
     torch.testing.assert_close(ho_cl.class_logits, ho.class_logits, rtol=1e-2, atol=1e-2)
+
+
+def _bf16_strided_depthwise_case(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(2, 8, 17, 16, generator=g).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+    w = torch.randn(8, 1, 3, 3, generator=g)
+    grad_out = torch.randn(2, 8, 9, 8, generator=g).to(torch.bfloat16)
+    return x, w, grad_out
+
+
+def test_strided_depthwise_bf16_conv_matches_float32_gradients() -> None:
+    from activescrew.detection.models.network_blocks import StridedDepthwiseConvBF16
+
+    x, w, grad_out = _bf16_strided_depthwise_case()
+    x_ours, w_ours = x.clone().requires_grad_(), w.clone().requires_grad_()
+    y = StridedDepthwiseConvBF16.apply(x_ours, w_ours, (2, 2), (1, 1))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y_native = torch.nn.functional.conv2d(x, w, None, 2, 1, 1, 8)
+    assert y.dtype == torch.bfloat16 and torch.equal(y, y_native)  # the forward pass is the native one
+    y.backward(grad_out)
+    assert x_ours.grad is not None and w_ours.grad is not None
+    assert x_ours.grad.dtype == torch.bfloat16 and w_ours.grad.dtype == torch.float32
+    # float32 reference on the same (bf16-representable) values
+    x32, w32 = x.float().requires_grad_(), w.to(torch.bfloat16).float().requires_grad_()
+    torch.nn.functional.conv2d(x32, w32, None, 2, 1, 1, 8).backward(grad_out.float())
+    assert x32.grad is not None and w32.grad is not None
+    scale_x, scale_w = float(x32.grad.abs().max()), float(w32.grad.abs().max())
+    assert (x_ours.grad.float() - x32.grad).abs().max() <= 2**-8 * scale_x
+    assert (w_ours.grad - w32.grad).abs().max() <= 2**-6 * scale_w
+
+
+def test_conv_block_uses_the_bf16_depthwise_op_only_when_training_under_bf16_autocast() -> None:
+    from activescrew.detection.models.network_blocks import ConvBNAct
+
+    strided = ConvBNAct(8, 8, 3, stride=2, groups=8)
+    plain = ConvBNAct(8, 8, 3, stride=1, groups=8)
+    seen: list[str] = []
+
+    def record(_module: nn.Module, args: tuple[torch.Tensor, ...]) -> None:
+        seen.append(type(args[0].grad_fn).__name__ if args[0].grad_fn is not None else "none")
+
+    strided.bn.register_forward_pre_hook(record)
+    plain.bn.register_forward_pre_hook(record)
+    x = torch.randn(2, 8, 16, 16, requires_grad=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        strided(x)
+        plain(x)
+        with torch.no_grad():
+            strided(x)
+    strided(x)  # float32
+    assert seen[0] == "StridedDepthwiseConvBF16Backward"
+    assert seen[1] != "StridedDepthwiseConvBF16Backward" and seen[1] != "none"
+    assert seen[2] == "none"
+    assert seen[3] != "StridedDepthwiseConvBF16Backward"
+    # gradients reach the input and the weight through the custom op, in their own dtypes
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = strided(x)
+    out.float().sum().backward()
+    assert x.grad is not None and x.grad.dtype == torch.float32 and bool(torch.isfinite(x.grad).all())
+    assert strided.conv.weight.grad is not None and strided.conv.weight.grad.dtype == torch.float32
+
+
+def test_silu_is_in_place_only_without_autograd() -> None:
+    from activescrew.detection.models.network_blocks import SiLU
+
+    act = SiLU()
+    x = torch.randn(4, 3)
+    expected = torch.nn.functional.silu(x.clone())
+    with torch.no_grad():
+        y = act(x)
+    assert y.data_ptr() == x.data_ptr() and torch.equal(y, expected)
+    leaf = torch.randn(4, 3, requires_grad=True)
+    before = leaf.detach().clone()
+    z = leaf * 1.0
+    out = act(z)
+    assert out.data_ptr() != z.data_ptr() and torch.equal(z.detach(), before)
+    out.sum().backward()
+    assert leaf.grad is not None
+    torch.testing.assert_close(leaf.grad, torch.sigmoid(before) * (1 + before * (1 - torch.sigmoid(before))))

@@ -6,9 +6,10 @@ follow the official Megvii checkpoints so that their state dicts load with ``str
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
@@ -19,10 +20,21 @@ BN_EPS = 1e-3
 BN_MOMENTUM = 0.03
 
 
+class SiLU(nn.SiLU):
+    """SiLU, in place only when autograd does not need its input.
+
+    Autograd saves SiLU's input for the backward pass, so an in-place SiLU makes it clone that input
+    first (about 5 % of a CPU training step); without gradients, in place is about 10 % faster.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.silu(x, inplace=not (torch.is_grad_enabled() and x.requires_grad))
+
+
 def make_activation(name: Activation) -> nn.Module:
     """The activation used after each conv + BN."""
     if name == "silu":
-        return nn.SiLU(inplace=True)
+        return SiLU()
     if name == "relu":
         return nn.ReLU(inplace=True)
     if name == "lrelu":
@@ -42,13 +54,72 @@ class ConvBNAct(nn.Module):
         self.act = make_activation(act)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.act(self.bn(self.conv(x)))
+        conv = self.conv
+        if _is_strided_depthwise(conv) and _needs_bf16_cpu_backward(x, conv.weight):
+            y = StridedDepthwiseConvBF16.apply(x.to(torch.bfloat16), conv.weight, conv.stride, conv.padding)
+        else:
+            y = conv(x)
+        return self.act(self.bn(y))
 
     def fuse_(self) -> None:
         """Fold the (eval-mode) BatchNorm into the conv, in place; for inference copies only."""
         if isinstance(self.bn, nn.BatchNorm2d):
             self.conv = fuse_conv_bn_eval(self.conv, self.bn)
             self.bn = nn.Identity()
+
+
+def _is_strided_depthwise(conv: nn.Conv2d) -> bool:
+    return (conv.groups > 1 and conv.groups == conv.in_channels == conv.out_channels and conv.bias is None
+            and max(conv.stride) > 1 and conv.dilation == (1, 1) and isinstance(conv.padding, tuple))
+
+
+def _needs_bf16_cpu_backward(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """True when this conv runs in bfloat16 on the CPU and autograd will need its gradients."""
+    if x.device.type != "cpu" or not torch.is_grad_enabled() or not (x.requires_grad or weight.requires_grad):
+        return False
+    if x.dtype == torch.bfloat16:
+        return True
+    return torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+
+
+class StridedDepthwiseConvBF16(torch.autograd.Function):
+    """A strided depthwise conv in bfloat16 whose input gradient is computed in float32.
+
+    oneDNN's bfloat16 input-gradient kernel for strided depthwise convs is 10-30x slower on the CPU
+    than its float32 one (and than the forward pass): 27 ms against 4 ms for a [8, 16, 208, 208]
+    input, a sixth of a YOLOX-nano training step. The forward pass and the weight gradient stay in
+    bfloat16; the input gradient is rounded to bfloat16 from the float32 result.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any, x: torch.Tensor, weight: torch.Tensor, stride: tuple[int, int], padding: tuple[int, int]
+    ) -> torch.Tensor:
+        w = weight.to(torch.bfloat16)
+        ctx.save_for_backward(x, w)
+        ctx.weight_dtype = weight.dtype
+        ctx.conv_args = (list(stride), list(padding))
+        with torch.autocast("cpu", enabled=False):
+            return F.conv2d(x, w, None, stride, padding, 1, x.shape[1])
+
+    @staticmethod
+    def backward(ctx: Any, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, ...]:  # type: ignore[override]
+        x, w = ctx.saved_tensors
+        stride, padding = ctx.conv_args
+        groups = x.shape[1]
+        grad_x = grad_w = None
+        if ctx.needs_input_grad[0]:
+            like_x = torch.empty_like(x, dtype=torch.float32)  # only its shape and layout are used
+            grad_x = torch.ops.aten.convolution_backward(
+                grad_out.float(), like_x, w.float(), None, stride, padding, [1, 1], False, [0, 0], groups,
+                [True, False, False],
+            )[0].to(torch.bfloat16)
+        if ctx.needs_input_grad[1]:
+            grad_w = torch.ops.aten.convolution_backward(
+                grad_out.to(torch.bfloat16), x, w, None, stride, padding, [1, 1], False, [0, 0], groups,
+                [False, True, False],
+            )[1].to(ctx.weight_dtype)
+        return grad_x, grad_w, None, None
 
 
 class DWConv(nn.Module):
