@@ -28,7 +28,8 @@ TARGETS = {"recall": 0.99, "precision": 0.99, "median_position_error_mm": 1.5, "
 
 
 def run_pack(
-    seed: int, weights: str | None, conf: float, look_past_views: int, refiner: Any, flip_tta: bool = False
+    seed: int, weights: str | None, conf: float, look_past_views: int, refiner: Any, flip_tta: bool = False,
+    box_from_view: bool = False,
 ) -> dict[str, Any]:
     from activescrew.mapping.scan import MapConfig
     from activescrew.mapping.simulation import map_simulated_pack, score_map, screws_in_sight
@@ -44,8 +45,15 @@ def run_pack(
             from activescrew.active.truth import SimTruthDetector
 
             detector = SimTruthDetector(cell)
+        patches = None
+        if box_from_view:  # as the real cell's `--pack-box view`: plan over the measured box's faces
+            from activescrew.mapping.plan import patches_from_box
+            from activescrew.mapping.simulation import sim_overview_extent
+
+            extent = sim_overview_extent(cell)
+            patches = patches_from_box(extent.lo_m, extent.hi_m)
         result, truth = map_simulated_pack(
-            cell, detector, MapConfig(look_past_views=look_past_views), box_refiner=refiner
+            cell, detector, MapConfig(look_past_views=look_past_views), box_refiner=refiner, patches=patches
         )
         wall_s = time.perf_counter() - t0
         truth = score_map(cell, result.screws, in_sight=screws_in_sight(cell))
@@ -77,6 +85,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="at most this many look-past views per pack (0 = off, the MapConfig default)")
     parser.add_argument("--box-refiner", help="box-refiner checkpoint or 'depth' (default: the shipped refiner)")
     parser.add_argument("--flip-tta", action="store_true", help="also detect in the mirrored frame (map default: off)")
+    parser.add_argument("--pack-box-from-view", action="store_true",
+                        help="plan over the faces of the pack box measured from an overview frame 1 m above the "
+                             "pack (`map --pack-box view`), not over the pack's true surfaces")
     parser.add_argument("--json", dest="json_out", help="write the rows and the summary here")
     args = parser.parse_args(argv)
     args.no_box_refinement = False
@@ -93,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for i in range(args.packs):
         row = run_pack(
-            args.first_seed + i, args.weights, args.conf, args.look_past_views, refiner, args.flip_tta
+            args.first_seed + i, args.weights, args.conf, args.look_past_views, refiner, args.flip_tta,
+            args.pack_box_from_view,
         )
         rows.append(row)
         print(
@@ -103,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
 
     print(
         f"Whole-pack map, {label}, packs {args.first_seed}..{args.first_seed + args.packs - 1}, "
-        f"look-past views <= {args.look_past_views}, aligned-view boxes: {refiner_label}\n"
+        f"look-past views <= {args.look_past_views}, aligned-view boxes: {refiner_label}, planned over "
+        f"{'the box measured from an overview frame' if args.pack_box_from_view else 'the true surfaces'}\n"
     )
     print(
         "| pack | screws (truth / in sight / map) | recall | recall in sight | precision "

@@ -153,3 +153,27 @@ def test_head_height_limits_are_checked():
 
     with pytest.raises(ValueError, match="min_head_height_m"):
         MapConfig(min_head_height_m=0.02, max_head_height_m=0.01)
+
+
+def test_map_with_the_pack_box_measured_from_an_overview_frame(tmp_path, capsys):
+    out = tmp_path / "map.json"
+    code = main(["map", "--sim", "--seed", str(SEED), "--truth-detector", "--pack-box", "view",
+                 "--report", str(tmp_path / "report"), "--json", str(out)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "pack box from the view" in printed and "--pack-box " in printed
+    doc = json.loads(out.read_text())
+    assert doc["truth"]["recall"] >= 0.9 and doc["truth"]["precision"] >= 0.9
+    plan = json.loads((tmp_path / "report" / "plan.json").read_text())
+    tiles = {t for v in plan["viewpoints"] for t in v["tiles"]}
+    assert tiles and all(t.split("[")[0] in {"top", "side_-x", "side_+x", "side_-y", "side_+y"} for t in tiles)
+
+
+def test_an_overview_frame_that_cuts_the_pack_is_refused_before_mapping(capsys):
+    with pytest.raises(SystemExit, match="--pack-box view: .*(image border|move the camera higher)"):
+        main(["map", "--sim", "--seed", str(SEED), "--truth-detector", "--pack-box", "view",
+              "--overview-height", "0.45"])
+    with pytest.raises(SystemExit, match="overview height must be within"):
+        main(["map", "--sim", "--truth-detector", "--pack-box", "view", "--overview-height", "5"])
+    with pytest.raises(SystemExit, match="expected 6 numbers"):
+        main(["map", "--sim", "--truth-detector", "--pack-box", "1,2,3"])

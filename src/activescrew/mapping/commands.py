@@ -17,8 +17,13 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
     add_box_refiner_options(parser)
     parser.add_argument(
         "--pack-box",
-        help="real cell: pack bounding box in the base frame, 'xmin,ymin,zmin,xmax,ymax,zmax' in m",
+        help="pack bounding box in the base frame, 'xmin,ymin,zmin,xmax,ymax,zmax' in m, or 'view': measure "
+             "it from one depth frame (real cell: at the arm's current pose, which must show the whole pack "
+             "with table around it; simulation: from --overview-height above the pack). Required on the real "
+             "cell; in simulation the default plans over the pack's true surfaces",
     )
+    parser.add_argument("--overview-height", type=float, default=1.0, metavar="M",
+                        help="simulation with --pack-box view: camera height above the table for that frame (1.0 m)")
     parser.add_argument(
         "--base-positions",
         choices=["one", "auto"],
@@ -104,7 +109,7 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
     import numpy as np
 
     from activescrew.active.commands import load_box_refiner
-    from activescrew.mapping.plan import patches_from_pack
+    from activescrew.mapping.plan import patches_from_box, patches_from_pack
     from activescrew.mapping.simulation import map_simulated_pack
     from activescrew.sim import SimCell
 
@@ -112,7 +117,13 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
         raise SystemExit(
             "--base-positions auto: the simulated cell has one fixed base (its packs fit the reach)"
         )
+    box = None if args.pack_box in (None, "view") else _parse_box(args.pack_box)
     with SimCell(args.seed) as cell:
+        patches = patches_from_pack(cell.pack)
+        if args.pack_box == "view":
+            box = _box_from_sim_overview(cell, args.overview_height)
+        if box is not None:
+            patches = patches_from_box(*box)
         if args.truth_detector:
             from activescrew.active.truth import SimTruthDetector
 
@@ -123,8 +134,9 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
 
             detector, label = load_detector(args.weights, args.conf, args.flip_tta)
         refiner, _ = load_box_refiner(args)
-        result, truth = map_simulated_pack(cell, detector, config, progress=print, box_refiner=refiner)
-        patches = patches_from_pack(cell.pack)
+        result, truth = map_simulated_pack(
+            cell, detector, config, progress=print, box_refiner=refiner, patches=None if box is None else patches
+        )
         truth_positions = np.array([s.position_base_m for s in cell.screws])
     payload = result.to_json()
     payload["detector"] = label
@@ -133,6 +145,33 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
     _summary(result, truth, label)
     _outputs(args, payload, result, patches, f"screw map, simulated pack {args.seed}", truth_positions)
     return 0 if result.screws else 1
+
+
+def _box_from_sim_overview(cell: Any, height_m: float) -> tuple[Any, Any]:
+    from activescrew.mapping.extent import PackExtentError
+    from activescrew.mapping.simulation import sim_overview_extent
+
+    try:
+        extent = sim_overview_extent(cell, height_m)
+    except (PackExtentError, ValueError) as e:
+        raise SystemExit(f"--pack-box view: {e}") from None
+    return _report_box(extent)
+
+
+def _measure_box(frame: Any, T_base_camera: Any) -> tuple[Any, Any]:
+    from activescrew.mapping.extent import PackExtentError, pack_box_from_view
+
+    try:
+        extent = pack_box_from_view(frame.depth_m, frame.intrinsics, T_base_camera)
+    except PackExtentError as e:
+        raise SystemExit(f"--pack-box view: {e}") from None
+    return _report_box(extent)
+
+
+def _report_box(extent: Any) -> tuple[Any, Any]:
+    print(extent.describe())
+    print(f"  (to reuse it: --pack-box {extent.as_flag()})")
+    return extent.lo_m, extent.hi_m
 
 
 def _parse_box(text: str | None) -> tuple[list[float], list[float]]:
@@ -167,7 +206,8 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
         raise SystemExit(
             "--hand-eye FILE is required on the real cell (run `activescrew calibrate hand-eye` first)"
         )
-    lo, hi = _parse_box(args.pack_box)
+    from_view = args.pack_box == "view"
+    box = None if from_view else _parse_box(args.pack_box)
     from activescrew.active.commands import load_box_refiner, load_detector
     from activescrew.hardware.realsense import RealSenseCamera, RealSenseConfig
     from activescrew.hardware.safety import SafetyLimits
@@ -181,8 +221,10 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
     refiner, _ = load_box_refiner(args)  # before connecting: a bad path fails with the arm untouched
     arm = URArm(URConfig(host=args.host, hand_eye_file=Path(args.hand_eye), limits=limits))
     camera = RealSenseCamera(RealSenseConfig())
-    patches = patches_from_box(lo, hi)
     with arm, camera:
+        if box is None:  # --pack-box view: the frame at the pose the operator left the arm in
+            box = _measure_box(camera.read(), arm.camera_pose())
+        patches = patches_from_box(*box)
         plan = plan_scan(
             patches,
             camera.intrinsics,

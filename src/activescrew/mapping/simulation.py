@@ -9,9 +9,18 @@ import numpy as np
 
 from activescrew.active.loop import BoxRefiner, ScrewDetector
 from activescrew.geometry.transforms import angle_between, invert, look_along
-from activescrew.hardware.interfaces import CollisionError, UnreachablePose
+from activescrew.hardware.interfaces import ArmError, CollisionError, UnreachablePose
+from activescrew.hardware.safety import UnsafeMotion
+from activescrew.mapping.extent import PackExtent, pack_box_from_view
 from activescrew.mapping.fusion import FusedScrew
-from activescrew.mapping.plan import Reachable, ScanPlan, ik_reachability, patches_from_pack, plan_scan
+from activescrew.mapping.plan import (
+    Reachable,
+    ScanPlan,
+    SurfacePatch,
+    ik_reachability,
+    patches_from_pack,
+    plan_scan,
+)
 from activescrew.mapping.scan import MapConfig, MapResult, PackMapper
 
 # A map screw matches a truth screw of the same class within this distance (issue 7), m.
@@ -39,11 +48,14 @@ def sim_reachability(cell: Any) -> Reachable:
     return reachable
 
 
-def plan_for_cell(cell: Any, config: MapConfig | None = None) -> ScanPlan:
-    """A scan plan over the simulated pack's screw-bearing surfaces, from the arm's current pose."""
+def plan_for_cell(
+    cell: Any, config: MapConfig | None = None, patches: list[SurfacePatch] | None = None
+) -> ScanPlan:
+    """A scan plan from the arm's current pose over ``patches`` (default: the simulated pack's
+    screw-bearing surfaces; ``patches_from_box`` gives what the real cell plans over)."""
     cfg = config or MapConfig()
     return plan_scan(
-        patches_from_pack(cell.pack),
+        patches_from_pack(cell.pack) if patches is None else patches,
         cell.intrinsics,
         sim_reachability(cell),
         cfg.scan,
@@ -142,19 +154,42 @@ def score_map(
     }
 
 
+def sim_overview_extent(cell: Any, height_m: float = 1.0) -> PackExtent:
+    """Move the camera ``height_m`` above the pack's centre on the table, looking down (the arm's
+    safety-capped motion, as on the real cell), and measure the pack's box from that depth frame.
+
+    Raises ValueError for a height outside 0.3-1.6 m or an overview pose the arm cannot reach, and
+    PackExtentError when the frame does not show the whole pack (``pack_box_from_view``).
+    """
+    if not 0.3 <= height_m <= 1.6:
+        raise ValueError(f"overview height must be within 0.3-1.6 m, got {height_m}")
+    cx, cy = cell.config.pack_centre_m
+    T_overview = look_along(np.array([0.0, 0.0, 1.0]), np.array([cx, cy, 0.0]), height_m, np.array([1.0, 0.0, 0.0]))
+    try:
+        moved = cell.move_camera_to(T_overview)
+    except (ArmError, UnsafeMotion) as e:
+        raise ValueError(f"the arm cannot move to the overview pose {height_m} m above the pack: {e}") from e
+    if moved.clamped:
+        raise ValueError(f"the arm could not reach the overview pose {height_m} m above the pack")
+    frame = cell.camera.read()
+    return pack_box_from_view(frame.depth_m, frame.intrinsics, cell.arm.camera_pose())
+
+
 def map_simulated_pack(
     cell: Any,
     detector: ScrewDetector,
     config: MapConfig | None = None,
     progress: Any = None,
     box_refiner: BoxRefiner | None = None,
+    patches: list[SurfacePatch] | None = None,
 ) -> tuple[MapResult, dict[str, Any]]:
-    """Plan, scan and fuse the cell's pack; returns the map and its ``truth`` block."""
+    """Plan (over ``patches``, default the pack's true surfaces), scan and fuse the cell's pack;
+    returns the map and its ``truth`` block."""
     cfg = config or MapConfig()
     import time
 
     t0 = time.perf_counter()
-    plan = plan_for_cell(cell, cfg)
+    plan = plan_for_cell(cell, cfg, patches)
     planning_ms = 1000 * (time.perf_counter() - t0)
     mapper = PackMapper(
         detector,
