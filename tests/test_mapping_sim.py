@@ -177,3 +177,55 @@ def test_an_overview_frame_that_cuts_the_pack_is_refused_before_mapping(capsys):
         main(["map", "--sim", "--truth-detector", "--pack-box", "view", "--overview-height", "5"])
     with pytest.raises(SystemExit, match="expected 6 numbers"):
         main(["map", "--sim", "--truth-detector", "--pack-box", "1,2,3"])
+
+
+def _real_cell_with_a_simulated_arm(monkeypatch, cell):
+    """`map --robot ur --camera realsense` with the UR and RealSense adapters replaced by the cell's."""
+    import activescrew.hardware.realsense as realsense
+    import activescrew.hardware.ur as ur
+
+    monkeypatch.setattr(ur, "URArm", lambda config: cell.arm)
+    monkeypatch.setattr(realsense, "RealSenseCamera", lambda config=None: cell.camera)
+    return ["map", "--robot", "ur", "--host", "127.0.0.1", "--camera", "realsense", "--hand-eye", "unused.json",
+            "--pack-box", "view"]
+
+
+def test_real_cell_pack_box_view_refuses_a_cut_view_without_moving(monkeypatch):
+    from activescrew.sim import SimCell
+
+    with SimCell(SEED) as cell:  # the start pose, 0.6 m up, shows only part of the pack
+        argv = _real_cell_with_a_simulated_arm(monkeypatch, cell)
+        q0 = cell.arm.joint_positions().copy()
+        with pytest.raises(SystemExit, match="--pack-box view: "):
+            main(argv)
+        np.testing.assert_array_equal(cell.arm.joint_positions(), q0)
+
+
+def test_real_cell_pack_box_view_plans_over_the_measured_box(monkeypatch, capsys):
+    import activescrew.mapping.plan as plan
+    from activescrew.geometry.transforms import look_along
+    from activescrew.sim import SimCell
+
+    class Planned(Exception):
+        pass
+
+    seen = {}
+
+    def record(patches, *args, **kwargs):
+        seen["patches"] = patches
+        raise Planned
+
+    monkeypatch.setattr(plan, "plan_scan", record)
+    with SimCell(SEED) as cell:
+        cx, cy = cell.config.pack_centre_m
+        cell.teleport_camera(look_along([0, 0, 1], [cx, cy, 0.0], 1.0, [1, 0, 0]))  # the operator's overview
+        argv = _real_cell_with_a_simulated_arm(monkeypatch, cell)
+        with pytest.raises(Planned):
+            main(argv)
+        screws = np.array([s.position_base_m for s in cell.screws])
+    assert "pack box from the view" in capsys.readouterr().out
+    top = next(p for p in seen["patches"] if p.name == "top")
+    lo = top.centre_m[:2] - np.array(top.half_extent_m)
+    hi = top.centre_m[:2] + np.array(top.half_extent_m)
+    assert np.all(screws[:, :2] >= lo) and np.all(screws[:, :2] <= hi)
+    assert screws[:, 2].max() <= top.centre_m[2]
