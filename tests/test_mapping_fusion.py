@@ -198,3 +198,20 @@ def test_weak_screws_are_dropped_from_the_final_map_only():
     assert len(kept) == 1 and kept[0].confidence == pytest.approx(0.45)
     with pytest.raises(ValueError, match="scan_min_confidence"):
         FusionConfig(scan_min_confidence=1.0)
+
+
+def test_many_weak_oblique_detections_do_not_make_a_screw_but_an_aligned_view_does():
+    p = np.array([0.6, 0.1, 0.12])
+    weak_oblique = [obs(p, v, tilt=t, score=0.4, azimuth=a) for v, (t, a) in enumerate(((40, 0), (45, 90)))]
+    # two views at 0.4 give a noisy-OR confidence of 0.64, above min_confidence
+    screws = fuse(weak_oblique, FusionConfig(weak_mean_score=0.0))
+    assert len(screws) == 1 and screws[0].confidence > 0.6 and screws[0].sigma_m > 0.001
+    assert fuse(weak_oblique) == []
+    # the same weak scores with an aligned view: the position is certain, so the screw stays
+    with_aligned = weak_oblique + [obs(p, 9, tilt=0.0, score=0.4)]
+    kept = fuse(with_aligned)
+    assert len(kept) == 1 and kept[0].sigma_m <= 0.001
+    # and strong oblique detections stay as they were
+    assert len(fuse([obs(p, v, tilt=t, score=0.8, azimuth=a) for v, (t, a) in enumerate(((40, 0), (45, 90)))])) == 1
+    with pytest.raises(ValueError, match="weak_max_sigma_m"):
+        FusionConfig(weak_max_sigma_m=0.0)

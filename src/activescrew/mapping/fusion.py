@@ -40,6 +40,11 @@ class FusionConfig:
     min_confidence: float = 0.5  # final-map screws below this confidence are dropped (chosen on packs 11000-11007)
     scan_min_confidence: float = 0.35  # ...and while scanning, so that alignments and revisits can still confirm them
     drop_unreliable_single_view: bool = True  # drop screws seen in one view only, with an unreliable box
+    # final-map screws whose detections score below this on average... (0 = off; chosen on packs 11000-11019)
+    weak_mean_score: float = 0.5
+    # ...and whose fused position is less certain than this are dropped: many weak detections make a
+    # high noisy-OR confidence, but a true screw gets a good aligned view (0.3-0.9 mm), m
+    weak_max_sigma_m: float = 0.001
     miss_margin: float = 0.05  # a view "should have seen" a screw this far (image fraction) inside, -
     miss_max_angle_deg: float = 50.0  # ...from at most this angle off its axis, deg
     miss_occlusion_m: float = 0.010  # ...and measured depth no nearer than this in front of it, m
@@ -53,7 +58,9 @@ class FusionConfig:
                 "FusionConfig.same_view_duplicate_radius_m must be >= 0 and below associate_radius_other_class_m, "
                 f"got {self.same_view_duplicate_radius_m}"
             )
-        for name in ("min_confidence", "scan_min_confidence"):
+        if self.weak_max_sigma_m <= 0:
+            raise ValueError(f"FusionConfig.weak_max_sigma_m must be positive (m), got {self.weak_max_sigma_m}")
+        for name in ("min_confidence", "scan_min_confidence", "weak_mean_score"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"FusionConfig.{name} must be in [0, 1), got {getattr(self, name)}")
 
@@ -356,6 +363,9 @@ def fuse(
             continue
         if cfg.drop_unreliable_single_view and len(seen) == 1 and all(o.truncated for o in support):
             continue
+        sigma_m = float(1.0 / math.sqrt(w.sum()))
+        if float(np.mean([o.score for o in support])) < cfg.weak_mean_score and sigma_m > cfg.weak_max_sigma_m:
+            continue
         out.append(
             FusedScrew(
                 position_base_m=position,
@@ -363,7 +373,7 @@ def fuse(
                 class_name=cls,
                 confidence=float(confidence),
                 views=len(seen),
-                sigma_m=float(1.0 / math.sqrt(w.sum())),
+                sigma_m=sigma_m,
                 best_view_angle_deg=float(min(angles)),
                 aligned=bool(min(full_angles) <= cfg.aligned_angle_deg),
                 misses=misses,
