@@ -59,7 +59,7 @@ def test_ros_command_builds_the_detector_with_flip_tta_only_when_asked(monkeypat
 
     built = []
 
-    def fake_spin(detector, ros_args=None):
+    def fake_spin(detector, ros_args=None, box_refiner=None):
         built.append(detector)
         return 0
 
@@ -68,3 +68,50 @@ def test_ros_command_builds_the_detector_with_flip_tta_only_when_asked(monkeypat
     assert main(["ros"]) == 0
     assert main(["ros", "--flip-tta"]) == 0
     assert [d.flip_tta for d in built] == [False, True]
+
+
+class _ShiftRefiner:
+    """A box-refiner double: moves every box 5 px right and records what it was given."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[tuple[int, ...], np.ndarray]] = []
+
+    def refine(self, rgb, depth_m, boxes_xyxy):
+        self.calls.append((np.asarray(depth_m).shape, np.asarray(boxes_xyxy).copy()))
+        return np.asarray(boxes_xyxy, dtype=np.float32) + np.array([5, 0, 5, 0], np.float32)
+
+
+def test_boxes_are_refined_before_they_are_localised_and_reported():
+    k = Intrinsics.d435(640, 480)
+    rgb = np.full((480, 640, 3), 100, np.uint8)
+    depth = np.zeros((480, 640), np.float32)
+    detector = _FixedBoxes(np.array([[300.0, 220.0, 340.0, 260.0]]), np.array([0.8]), np.array([1]), ["hex_nut"])
+    refiner = _ShiftRefiner()
+    result = locate_screws(rgb, depth, k, detector, box_refiner=refiner)
+    ((shape, given),) = refiner.calls
+    assert shape == (480, 640) and given.tolist() == [[300.0, 220.0, 340.0, 260.0]]
+    assert result.not_localised[0]["box_xyxy"] == [305.0, 220.0, 345.0, 260.0]
+    assert locate_screws(rgb, depth, k, detector).not_localised[0]["box_xyxy"] == [300.0, 220.0, 340.0, 260.0]
+
+
+def test_ros_command_loads_the_box_refiner_only_when_asked(monkeypatch, tmp_path):
+    import pytest
+
+    pytest.importorskip("rclpy")
+    import activescrew.ros.node as node
+    from activescrew.cli import main
+    from activescrew.detection.refiner import BoxRefiner
+
+    given = []
+
+    def fake_spin(detector, ros_args=None, box_refiner=None):
+        given.append(box_refiner)
+        return 0
+
+    monkeypatch.setattr(node, "spin", fake_spin)
+    monkeypatch.setattr(node, "ros_environment_defaults", lambda: None)
+    assert main(["ros"]) == 0
+    assert main(["ros", "--box-refiner"]) == 0
+    assert given[0] is None and isinstance(given[1], BoxRefiner)
+    assert main(["ros", "--box-refiner", str(tmp_path / "missing")]) == 2
+    assert len(given) == 2

@@ -27,6 +27,11 @@ def configure_ros(parser: argparse.ArgumentParser) -> None:
         help="also detect in the mirrored image, one NMS over both (about twice the network time; "
              "off by default, as for `activescrew map`)",
     )
+    parser.add_argument(
+        "--box-refiner", nargs="?", const="shipped", default=None, metavar="PATH",
+        help="tighten each box on its RGB-D crop before localising (off by default); without PATH the "
+             "shipped refiner, which was trained on simulated views (check it on your frames)",
+    )
 
 
 def run_ros(args: argparse.Namespace) -> int:
@@ -62,4 +67,15 @@ def run_ros(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: --weights {weights}: {exc}", file=sys.stderr)
         return 2
-    return spin(detector, ros_args)
+    refiner = None
+    if args.box_refiner is not None:
+        from activescrew.detection.refiner import BoxRefiner
+        from activescrew.models import DEFAULT_BOX_REFINER
+
+        path = DEFAULT_BOX_REFINER if args.box_refiner == "shipped" else Path(args.box_refiner)
+        try:
+            refiner = BoxRefiner.from_checkpoint(path)
+        except (FileNotFoundError, ValueError) as exc:
+            print(f"error: --box-refiner {path}: {exc}", file=sys.stderr)
+            return 2
+    return spin(detector, ros_args, refiner)

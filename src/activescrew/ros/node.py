@@ -19,6 +19,7 @@ from activescrew.ros.convert import (
 from activescrew.ros.pairing import FramePair, FramePairer
 from activescrew.ros.pipeline import (
     CLASS_COLOURS_RGB,
+    BoxRefiner,
     FrameResult,
     LocaliseConfig,
     ScrewDetector,
@@ -77,8 +78,14 @@ def _stamp_s(header: Any) -> float:
     return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
 
 
-def make_node(detector: ScrewDetector, parameter_overrides: dict[str, Any] | None = None, **node_kwargs: Any) -> Any:
-    """Create the node (rclpy must be initialised). ``parameter_overrides`` set parameters before start."""
+def make_node(
+    detector: ScrewDetector,
+    parameter_overrides: dict[str, Any] | None = None,
+    box_refiner: BoxRefiner | None = None,
+    **node_kwargs: Any,
+) -> Any:
+    """Create the node (rclpy must be initialised). ``parameter_overrides`` set parameters before start;
+    ``box_refiner`` tightens the detector's boxes before localisation."""
     import rclpy.node
     from geometry_msgs.msg import Point, Pose, PoseArray, Quaternion
     from rcl_interfaces.msg import ParameterDescriptor
@@ -98,6 +105,7 @@ def make_node(detector: ScrewDetector, parameter_overrides: dict[str, Any] | Non
             for name, (default, description) in PARAMETERS.items():
                 self.declare_parameter(name, default, ParameterDescriptor(description=description))
             self.detector = detector
+            self.box_refiner = box_refiner
             self.reported: list[str] = []  # every distinct problem, in the order first logged
             self._reported_keys: set[str] = set()
             self._latest = _Latest()
@@ -183,7 +191,7 @@ def make_node(detector: ScrewDetector, parameter_overrides: dict[str, Any] | Non
                 ransac_threshold_m=float(self._param("ransac_threshold_m")),
             )
             try:
-                result = locate_screws(rgb, depth, intrinsics, self.detector, cfg)
+                result = locate_screws(rgb, depth, intrinsics, self.detector, cfg, self.box_refiner)
             except Exception as exc:  # a detector failure must not take the node down
                 return False, self.problem(f"detection failed: {type(exc).__name__}: {exc}", "detector")
             self._publish(pair.colour.header, rgb, result)
@@ -262,14 +270,14 @@ def make_node(detector: ScrewDetector, parameter_overrides: dict[str, Any] | Non
     return ScrewNode()
 
 
-def spin(detector: ScrewDetector, ros_args: list[str] | None = None) -> int:
+def spin(detector: ScrewDetector, ros_args: list[str] | None = None, box_refiner: BoxRefiner | None = None) -> int:
     """Initialise rclpy with ``ros_args`` (e.g. a params file), run the node until Ctrl-C."""
     ros_environment_defaults()
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
     rclpy.init(args=["activescrew", *(ros_args or [])])
-    node = make_node(detector)
+    node = make_node(detector, box_refiner=box_refiner)
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):

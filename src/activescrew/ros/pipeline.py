@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from activescrew.active.localize import TooFewPoints, fit_screw
+from activescrew.active.loop import BoxRefiner
 from activescrew.geometry.camera import Intrinsics
 from activescrew.geometry.plane import PlaneFitError
 from activescrew.perception.segment import SegmentationError
@@ -87,13 +88,21 @@ def locate_screws(
     intrinsics: Intrinsics,
     detector: ScrewDetector,
     config: LocaliseConfig | None = None,
+    box_refiner: BoxRefiner | None = None,
 ) -> FrameResult:
-    """Detect boxes in ``rgb`` and place each screw's top centre and axis (camera frame, m)."""
+    """Detect boxes in ``rgb`` and place each screw's top centre and axis (camera frame, m).
+
+    ``box_refiner`` first tightens every detector box on the RGB-D crop around it (the boxes
+    published and localised are the refined ones).
+    """
     cfg = config or LocaliseConfig()
     det = detector.detect(rgb)
+    boxes = np.asarray(det.boxes_xyxy, dtype=float).reshape(-1, 4)
+    if box_refiner is not None and len(boxes):
+        boxes = np.asarray(box_refiner.refine(rgb, np.asarray(depth_m, np.float32), boxes), dtype=float).reshape(-1, 4)
     screws: list[LocatedScrew] = []
     skipped: list[dict[str, Any]] = []
-    for i, box in enumerate(np.asarray(det.boxes_xyxy, dtype=float).reshape(-1, 4)):
+    for i, box in enumerate(boxes):
         name, score = str(det.class_names[i]), float(det.scores[i])
         try:
             fit = fit_screw(
