@@ -50,25 +50,31 @@ def test_annotate_draws_boxes_on_a_copy():
     assert tuple(out[30, 50]) == (160, 160, 160)  # not localised: grey
 
 
-def test_ros_command_builds_the_detector_with_flip_tta_only_when_asked(monkeypatch):
+def _spin_calls(monkeypatch) -> list[tuple[object, object]]:
+    """Run `activescrew ros` without ROS: each (detector, box_refiner) the command would spin with."""
     import pytest
 
     pytest.importorskip("rclpy")
     import activescrew.ros.node as node
-    from activescrew.cli import main
 
-    built = []
+    calls: list[tuple[object, object]] = []
 
     def fake_spin(detector, ros_args=None, box_refiner=None):
-        built.append(detector)
+        calls.append((detector, box_refiner))
         return 0
 
     monkeypatch.setattr(node, "spin", fake_spin)
     monkeypatch.setattr(node, "ros_environment_defaults", lambda: None)  # no ROS environment is touched
+    return calls
+
+
+def test_ros_command_builds_the_detector_with_flip_tta_only_when_asked(monkeypatch):
+    from activescrew.cli import main
+
+    calls = _spin_calls(monkeypatch)
     assert main(["ros"]) == 0
     assert main(["ros", "--flip-tta"]) == 0
-    assert [d.flip_tta for d in built] == [False, True]
-
+    assert [d.flip_tta for d, _ in calls] == [False, True]
 
 class _ShiftRefiner:
     """A box-refiner double: moves every box 5 px right and records what it was given."""
@@ -95,23 +101,12 @@ def test_boxes_are_refined_before_they_are_localised_and_reported():
 
 
 def test_ros_command_loads_the_box_refiner_only_when_asked(monkeypatch, tmp_path):
-    import pytest
-
-    pytest.importorskip("rclpy")
-    import activescrew.ros.node as node
     from activescrew.cli import main
     from activescrew.detection.refiner import BoxRefiner
 
-    given = []
-
-    def fake_spin(detector, ros_args=None, box_refiner=None):
-        given.append(box_refiner)
-        return 0
-
-    monkeypatch.setattr(node, "spin", fake_spin)
-    monkeypatch.setattr(node, "ros_environment_defaults", lambda: None)
+    calls = _spin_calls(monkeypatch)
     assert main(["ros"]) == 0
     assert main(["ros", "--box-refiner"]) == 0
-    assert given[0] is None and isinstance(given[1], BoxRefiner)
+    assert calls[0][1] is None and isinstance(calls[1][1], BoxRefiner)
     assert main(["ros", "--box-refiner", str(tmp_path / "missing")]) == 2
-    assert len(given) == 2
+    assert len(calls) == 2
