@@ -229,3 +229,18 @@ def test_real_cell_pack_box_view_plans_over_the_measured_box(monkeypatch, capsys
     hi = top.centre_m[:2] + np.array(top.half_extent_m)
     assert np.all(screws[:, :2] >= lo) and np.all(screws[:, :2] <= hi)
     assert screws[:, 2].max() <= top.centre_m[2]
+
+
+def test_real_cell_pack_box_view_without_a_frame_is_a_clear_error(monkeypatch):
+    from activescrew.hardware.interfaces import FrameError
+    from activescrew.sim import SimCell
+
+    with SimCell(SEED) as cell:
+        argv = _real_cell_with_a_simulated_arm(monkeypatch, cell)
+
+        def no_frame():
+            raise FrameError("no frames for 5 s")
+
+        monkeypatch.setattr(cell.camera, "read", no_frame)
+        with pytest.raises(SystemExit, match="--pack-box view: no frame from the camera: no frames for 5 s"):
+            main(argv)

@@ -206,9 +206,9 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
         raise SystemExit(
             "--hand-eye FILE is required on the real cell (run `activescrew calibrate hand-eye` first)"
         )
-    from_view = args.pack_box == "view"
-    box = None if from_view else _parse_box(args.pack_box)
+    box = None if args.pack_box == "view" else _parse_box(args.pack_box)
     from activescrew.active.commands import load_box_refiner, load_detector
+    from activescrew.hardware.interfaces import FrameError
     from activescrew.hardware.realsense import RealSenseCamera, RealSenseConfig
     from activescrew.hardware.safety import SafetyLimits
     from activescrew.hardware.ur import URArm, URConfig
@@ -223,7 +223,11 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
     camera = RealSenseCamera(RealSenseConfig())
     with arm, camera:
         if box is None:  # --pack-box view: the frame at the pose the operator left the arm in
-            box = _measure_box(camera.read(), arm.camera_pose())
+            try:
+                frame = camera.read()
+            except FrameError as e:
+                raise SystemExit(f"--pack-box view: no frame from the camera: {e}") from None
+            box = _measure_box(frame, arm.camera_pose())
         patches = patches_from_box(*box)
         plan = plan_scan(
             patches,
