@@ -119,11 +119,9 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
         )
     box = None if args.pack_box in (None, "view") else _parse_box(args.pack_box)
     with SimCell(args.seed) as cell:
-        patches = patches_from_pack(cell.pack)
         if args.pack_box == "view":
             box = _box_from_sim_overview(cell, args.overview_height)
-        if box is not None:
-            patches = patches_from_box(*box)
+        patches = patches_from_pack(cell.pack) if box is None else patches_from_box(*box)
         if args.truth_detector:
             from activescrew.active.truth import SimTruthDetector
 
@@ -135,7 +133,7 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
             detector, label = load_detector(args.weights, args.conf, args.flip_tta)
         refiner, _ = load_box_refiner(args)
         result, truth = map_simulated_pack(
-            cell, detector, config, progress=print, box_refiner=refiner, patches=None if box is None else patches
+            cell, detector, config, progress=print, box_refiner=refiner, patches=patches
         )
         truth_positions = np.array([s.position_base_m for s in cell.screws])
     payload = result.to_json()

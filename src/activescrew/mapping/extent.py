@@ -93,8 +93,7 @@ def pack_box_from_view(
     v, u = np.nonzero(valid)
     points = transform_points(T, deproject(u, v, d[v, u], intrinsics).reshape(-1, 3))  # [N, 3] base frame
 
-    normal, offset = _table_plane(points, cfg)
-    tilt = float(np.degrees(np.arccos(np.clip(normal[2], -1.0, 1.0))))
+    normal, offset, tilt = _table_plane(points, cfg)
     height = points @ normal - offset  # [N] above the table, m
     above = np.zeros(d.shape, dtype=np.uint8)
     above[v[height > cfg.min_height_m], u[height > cfg.min_height_m]] = 1
@@ -110,10 +109,10 @@ def pack_box_from_view(
             "or the pack's top when no table is in view: then move the camera higher)"
         )
     largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    area = int(stats[largest, cv2.CC_STAT_AREA])
-    if area < cfg.min_region_fraction * n_valid:
+    region_area = int(stats[largest, cv2.CC_STAT_AREA])
+    if region_area < cfg.min_region_fraction * n_valid:
         raise PackExtentError(
-            f"the largest raised region has {area} pixels, under {cfg.min_region_fraction:.0%} of the view's "
+            f"the largest raised region has {region_area} pixels, under {cfg.min_region_fraction:.0%} of the view's "
             f"{n_valid}: no pack in view?"
         )
     x0, y0, w, h = (int(stats[largest, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH,
@@ -126,7 +125,6 @@ def pack_box_from_view(
             "Move the camera higher or farther back, or give --pack-box by hand"
         )
     in_pack = (labels[v, u] == largest) & (raised[v, u] > 0)
-    area = int(in_pack.sum())
     pack_points = points[in_pack]
     lo = pack_points.min(axis=0) - cfg.margin_m
     hi = pack_points.max(axis=0) + cfg.margin_m
@@ -135,11 +133,11 @@ def pack_box_from_view(
     top = float(np.percentile(pack_points[:, 2], cfg.top_percentile))
     lo[2] = table_z
     hi[2] = top + cfg.margin_m
-    return PackExtent(lo, hi, table_z, tilt, area)
+    return PackExtent(lo, hi, table_z, tilt, int(in_pack.sum()))
 
 
-def _table_plane(points: FloatArray, cfg: PackExtentConfig) -> tuple[FloatArray, float]:
-    """Unit normal (pointing up) and offset (n . p = offset) of the table, base frame."""
+def _table_plane(points: FloatArray, cfg: PackExtentConfig) -> tuple[FloatArray, float, float]:
+    """Unit normal (pointing up), offset (n . p = offset) and tilt from base +z (deg) of the table."""
     lowest = float(np.percentile(points[:, 2], 1.0))
     band = points[points[:, 2] < lowest + cfg.table_band_m]
     if len(band) < 200:
@@ -157,4 +155,4 @@ def _table_plane(points: FloatArray, cfg: PackExtentConfig) -> tuple[FloatArray,
             f"the lowest plane in view is tilted {tilt:.0f} deg from the base's z axis (at most "
             f"{cfg.max_table_tilt_deg:.0f}): is the table in view, and is the hand-eye calibration right?"
         )
-    return normal, float(normal @ np.asarray(fit.point, dtype=float))
+    return normal, float(normal @ np.asarray(fit.point, dtype=float)), tilt
