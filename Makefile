@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 EXTRAS ?= sim,hardware,onnx,bench,ros,dev
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | md5sum | cut -c1-12)-$(subst $(comma),_,$(EXTRAS))
 comma := ,
-APT_PACKAGES := libegl1 libgl1 libgles2 libegl-mesa0 libgl1-mesa-dri libosmesa6 libusb-1.0-0 libgomp1
+APT_PACKAGES := libegl1 libgl1 libgles2 libegl-mesa0 libgl1-mesa-dri libosmesa6 libusb-1.0-0 libgomp1 gcc libc6-dev
 export MUJOCO_GL ?= egl
 
 .PHONY: setup sysdeps venv test lint typecheck pytest demo bench clean

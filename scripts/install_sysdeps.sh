@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Installs the Debian packages that headless rendering (EGL/OSMesa) and the hardware SDKs (libusb) load.
+# Installs the Debian packages that headless rendering (EGL/OSMesa) and the hardware SDKs (libusb) load,
+# and the C compiler that builds the fused training kernel (activescrew.detection.models.fused_bn_silu).
 # Installs only what is missing; as a non-root user it prints the exact command instead.
 set -euo pipefail
 missing=()

@@ -13,6 +13,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from .fused_bn_silu import fused_bn_silu, fused_bn_silu_applies
+
 Activation = Literal["silu", "relu", "lrelu"]
 
 # The official models set these on every BatchNorm after construction (yolox/exp/yolox_base.py).
@@ -43,7 +45,11 @@ def make_activation(name: Activation) -> nn.Module:
 
 
 class ConvBNAct(nn.Module):
-    """Conv2d (no bias, 'same' padding) -> BatchNorm2d -> activation."""
+    """Conv2d (no bias, 'same' padding) -> BatchNorm2d -> activation.
+
+    When training in bf16 on an AVX-512 CPU with channels-last activations, BatchNorm + SiLU run in one
+    fused kernel (``fused_bn_silu``); everywhere else they are PyTorch's modules.
+    """
 
     def __init__(
         self, in_ch: int, out_ch: int, ksize: int, stride: int = 1, groups: int = 1, act: Activation = "silu"
@@ -59,6 +65,8 @@ class ConvBNAct(nn.Module):
             y = StridedDepthwiseConvBF16.apply(x.to(torch.bfloat16), conv.weight, conv.stride, conv.padding)
         else:
             y = conv(x)
+        if isinstance(self.act, SiLU) and fused_bn_silu_applies(y, self.bn):
+            return fused_bn_silu(y, self.bn)
         return self.act(self.bn(y))
 
     def fuse_(self) -> None:

@@ -1,0 +1,215 @@
+"""The fused training-mode BatchNorm + SiLU kernel (bfloat16, channels last, AVX-512 CPUs)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from activescrew.detection.models import fused_bn_silu as fb
+from activescrew.detection.models.network_blocks import BN_EPS, BN_MOMENTUM, ConvBNAct
+
+CPU_LACKS = [f for f in fb.REQUIRED_CPU_FLAGS if f not in fb.cpu_flags()]
+needs_avx512_bf16 = pytest.mark.skipif(bool(CPU_LACKS), reason=f"this CPU lacks {CPU_LACKS}")
+
+
+@pytest.fixture
+def fresh_kernel_state(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    """A private kernel cache and a forgotten load, restored afterwards."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    fb._reset_for_tests()
+    yield tmp_path / "activescrew" / "kernels"
+    fb._reset_for_tests()
+
+
+def _bn(channels: int, seed: int) -> nn.BatchNorm2d:
+    g = torch.Generator().manual_seed(seed)
+    bn = nn.BatchNorm2d(channels, eps=BN_EPS, momentum=BN_MOMENTUM)
+    with torch.no_grad():
+        bn.weight.copy_(torch.rand(channels, generator=g) + 0.5)
+        bn.bias.copy_(torch.randn(channels, generator=g) * 0.3)
+        bn.running_mean.copy_(torch.randn(channels, generator=g))
+        bn.running_var.copy_(torch.rand(channels, generator=g) + 0.5)
+    return bn.train()
+
+
+def _case(shape: tuple[int, int, int, int], seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    # a large mean against the spread, where one-pass variance formulas lose digits
+    x = (torch.randn(shape, generator=g) * 1.5 + 3.0).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+    grad = torch.randn(shape, generator=g).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+    return x, grad
+
+
+def _float64_reference(
+    x: torch.Tensor, grad: torch.Tensor, bn: nn.BatchNorm2d
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """silu(batch_norm(x)) in float64 on the same bf16 values: output, input/weight/bias gradients,
+    running mean and variance after the step."""
+    x64 = x.double().requires_grad_()
+    w64 = bn.weight.detach().double().requires_grad_()
+    b64 = bn.bias.detach().double().requires_grad_()
+    rm, rv = bn.running_mean.double().clone(), bn.running_var.double().clone()  # type: ignore[union-attr]
+    z = F.silu(F.batch_norm(x64, rm, rv, w64, b64, True, BN_MOMENTUM, BN_EPS))
+    z.backward(grad.double())
+    assert x64.grad is not None and w64.grad is not None and b64.grad is not None
+    return z.detach(), x64.grad, w64.grad, b64.grad, rm, rv
+
+
+@needs_avx512_bf16
+@pytest.mark.parametrize(
+    "shape",
+    [(4, 16, 12, 10), (2, 24, 9, 7), (3, 40, 5, 6)],  # 24 and 40 channels: a masked tail of 8 lanes
+)
+def test_fused_matches_float64_batchnorm_silu(shape: tuple[int, int, int, int]) -> None:
+    x, grad = _case(shape, seed=shape[1])
+    bn = _bn(shape[1], seed=1)
+    z_ref, gx_ref, gw_ref, gb_ref, rm_ref, rv_ref = _float64_reference(x, grad, bn)
+    assert bn.num_batches_tracked is not None
+    tracked = int(bn.num_batches_tracked)
+
+    xin = x.clone().requires_grad_()
+    assert fb.fused_bn_silu_applies(xin, bn)
+    z = fb.fused_bn_silu(xin, bn)
+    assert z.dtype == torch.bfloat16 and z.is_contiguous(memory_format=torch.channels_last)
+    assert type(z.grad_fn).__name__ == "BatchNormSiLUBF16Backward"
+    z.backward(grad)
+    assert xin.grad is not None and bn.weight.grad is not None and bn.bias.grad is not None
+
+    # the output and the input gradient are rounded to bf16 once (relative 2^-8), from float32 arithmetic
+    assert (z.double() - z_ref).abs().max() <= 2**-8 * z_ref.abs().max()
+    assert (xin.grad.double() - gx_ref).abs().max() <= 2**-7 * gx_ref.abs().max()
+    torch.testing.assert_close(bn.weight.grad.double(), gw_ref, rtol=1e-4, atol=1e-4 * float(gw_ref.abs().max()))
+    torch.testing.assert_close(bn.bias.grad.double(), gb_ref, rtol=1e-4, atol=1e-4 * float(gb_ref.abs().max()))
+    torch.testing.assert_close(bn.running_mean.double(), rm_ref, rtol=1e-5, atol=1e-6)  # type: ignore[union-attr]
+    torch.testing.assert_close(bn.running_var.double(), rv_ref, rtol=1e-5, atol=1e-6)  # type: ignore[union-attr]
+    assert int(bn.num_batches_tracked) == tracked + 1
+
+
+@needs_avx512_bf16
+def test_gradient_of_a_channel_slice_is_read_in_place() -> None:
+    """The backward of torch.cat hands each branch a channel slice of a wider channels-last gradient."""
+    x, _ = _case((2, 16, 6, 5), seed=3)
+    wide = torch.randn(2, 48, 6, 5).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+    sliced = wide[:, 16:32]
+    assert fb._channels_last_row_stride(sliced) == 48
+    assert fb._channels_last_row_stride(sliced.contiguous()) is None  # NCHW
+    results = []
+    for grad in (sliced, sliced.contiguous(memory_format=torch.channels_last)):
+        bn = _bn(16, seed=2)
+        xin = x.clone().requires_grad_()
+        fb.fused_bn_silu(xin, bn).backward(grad)
+        assert xin.grad is not None and bn.weight.grad is not None
+        results.append((xin.grad.clone(), bn.weight.grad.clone()))
+    assert torch.equal(results[0][0], results[1][0]) and torch.equal(results[0][1], results[1][1])
+
+
+@needs_avx512_bf16
+def test_results_repeat_exactly_with_two_threads() -> None:
+    x, grad = _case((4, 32, 20, 20), seed=5)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        runs = []
+        for _ in range(3):
+            bn = _bn(32, seed=4)
+            xin = x.clone().requires_grad_()
+            z = fb.fused_bn_silu(xin, bn)
+            z.backward(grad)
+            assert xin.grad is not None and bn.weight.grad is not None and bn.running_var is not None
+            runs.append((z.detach(), xin.grad, bn.weight.grad.clone(), bn.running_var.clone()))
+    finally:
+        torch.set_num_threads(threads)
+    for other in runs[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(runs[0], other, strict=True))
+
+
+@needs_avx512_bf16
+def test_conv_block_routes_only_bf16_channels_last_training_through_the_kernel() -> None:
+    block = ConvBNAct(8, 16, 1).to(memory_format=torch.channels_last).train()
+    x = torch.randn(2, 8, 10, 10).contiguous(memory_format=torch.channels_last).requires_grad_()
+
+    def grad_fn_name(out: torch.Tensor) -> str:
+        return type(out.grad_fn).__name__
+
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert grad_fn_name(block(x)) == "BatchNormSiLUBF16Backward"
+        with torch.no_grad():
+            assert block(x).grad_fn is None
+        nchw_block = ConvBNAct(8, 16, 1).train()
+        assert grad_fn_name(nchw_block(x.contiguous())) != "BatchNormSiLUBF16Backward"  # NCHW activations
+        block.eval()
+        assert grad_fn_name(block(x)) != "BatchNormSiLUBF16Backward"  # running statistics: PyTorch's op
+        block.train()
+    assert grad_fn_name(block(x)) != "BatchNormSiLUBF16Backward"  # float32
+    relu_block = ConvBNAct(8, 16, 1, act="relu").to(memory_format=torch.channels_last).train()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert grad_fn_name(relu_block(x)) != "BatchNormSiLUBF16Backward"
+    # gradients reach the block's input and parameters through the kernel
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = block(x)
+    out.float().square().mean().backward()
+    assert x.grad is not None and bool(torch.isfinite(x.grad).all()) and float(x.grad.abs().max()) > 0
+    assert block.bn.weight.grad is not None and block.conv.weight.grad is not None  # type: ignore[union-attr]
+
+
+@needs_avx512_bf16
+def test_kernel_is_compiled_once_into_the_cache(fresh_kernel_state: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    assert fb.load_kernel() is not None and fb.unavailable_reason() is None
+    built = sorted(fresh_kernel_state.glob("bn_silu_bf16-*.so"))
+    assert len(built) == 1
+    fb._reset_for_tests()
+
+    def no_build(*_args: object) -> None:
+        raise AssertionError("compiled again although the cache holds the library")
+
+    monkeypatch.setattr(fb, "_build", no_build)
+    assert fb.load_kernel() is not None
+
+
+def test_missing_compiler_falls_back_to_pytorch_with_one_warning(
+    fresh_kernel_state: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setattr(fb, "cpu_flags", lambda: set(fb.REQUIRED_CPU_FLAGS))
+    monkeypatch.setattr(fb, "_compiler", lambda: None)
+    with caplog.at_level(logging.WARNING, logger=fb.__name__):
+        assert fb.load_kernel() is None
+        assert fb.load_kernel() is None
+    assert "no C compiler" in str(fb.unavailable_reason())
+    assert sum("not used" in r.getMessage() for r in caplog.records) == 1
+    # training still works, on PyTorch's BatchNorm and SiLU
+    block = ConvBNAct(8, 16, 1).to(memory_format=torch.channels_last).train()
+    x = torch.randn(2, 8, 6, 6).contiguous(memory_format=torch.channels_last).requires_grad_()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = block(x)
+    assert type(out.grad_fn).__name__ != "BatchNormSiLUBF16Backward"
+    out.float().sum().backward()
+    assert x.grad is not None
+
+
+def test_cpu_without_avx512_bf16_is_named(fresh_kernel_state: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(fb, "cpu_flags", lambda: {"avx512f", "avx2"})
+    assert fb.load_kernel() is None
+    assert "avx512bw" in str(fb.unavailable_reason()) and "avx512_bf16" in str(fb.unavailable_reason())
+
+
+def test_environment_variable_turns_the_kernel_off(fresh_kernel_state: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(fb.DISABLE_ENV, "0")
+    assert fb.load_kernel() is None
+    assert fb.DISABLE_ENV in str(fb.unavailable_reason())
+    assert not list(fresh_kernel_state.glob("*.so"))
+
+
+def test_failed_compilation_leaves_no_library_behind(tmp_path: Path) -> None:
+    cc = fb._compiler()
+    if cc is None:
+        pytest.skip("no C compiler")
+    out = tmp_path / "kernels" / "broken.so"
+    with pytest.raises(RuntimeError, match="bn_silu_bf16.c"):
+        fb._build(cc, b"this is not C;\n", out)
+    assert not out.exists() and not list(out.parent.iterdir())
