@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from .cpu_kernels import load_kernels
 from .fused_bn_silu import fused_bn_silu, fused_bn_silu_applies
 
 Activation = Literal["silu", "relu", "lrelu"]
@@ -96,7 +97,9 @@ class StridedDepthwiseConvBF16(torch.autograd.Function):
     oneDNN's bfloat16 input-gradient kernel for strided depthwise convs is 10-30x slower on the CPU
     than its float32 one (and than the forward pass): 27 ms against 4 ms for a [8, 16, 208, 208]
     input, a sixth of a YOLOX-nano training step. The forward pass and the weight gradient stay in
-    bfloat16; the input gradient is rounded to bfloat16 from the float32 result.
+    bfloat16 (oneDNN); the input gradient comes from our C kernel (``kernels/dwconv_bf16.c``, float32
+    arithmetic on the bf16 values, no conversion passes) or, where it cannot run, from oneDNN's float32
+    kernel, and is rounded to bfloat16 once either way.
     """
 
     @staticmethod
@@ -117,17 +120,44 @@ class StridedDepthwiseConvBF16(torch.autograd.Function):
         groups = x.shape[1]
         grad_x = grad_w = None
         if ctx.needs_input_grad[0]:
-            like_x = torch.empty_like(x, dtype=torch.float32)  # only its shape and layout are used
-            grad_x = torch.ops.aten.convolution_backward(
-                grad_out.float(), like_x, w.float(), None, stride, padding, [1, 1], False, [0, 0], groups,
-                [True, False, False],
-            )[0].to(torch.bfloat16)
+            grad_x = _depthwise_input_grad_kernel(grad_out, w, x.shape, stride, padding)
+            if grad_x is None:
+                like_x = torch.empty_like(x, dtype=torch.float32)  # only its shape and layout are used
+                grad_x = torch.ops.aten.convolution_backward(
+                    grad_out.float(), like_x, w.float(), None, stride, padding, [1, 1], False, [0, 0], groups,
+                    [True, False, False],
+                )[0].to(torch.bfloat16)
         if ctx.needs_input_grad[1]:
             grad_w = torch.ops.aten.convolution_backward(
                 grad_out.to(torch.bfloat16), x, w, None, stride, padding, [1, 1], False, [0, 0], groups,
                 [False, True, False],
             )[1].to(ctx.weight_dtype)
         return grad_x, grad_w, None, None
+
+
+def _depthwise_input_grad_kernel(
+    grad_out: torch.Tensor, w: torch.Tensor, x_shape: torch.Size, stride: list[int], padding: list[int]
+) -> torch.Tensor | None:
+    """The input gradient [N, C, H, W] (bf16, channels last) from our C kernel, float32 inside; None where
+    the kernel cannot run here (then the float32 oneDNN route is taken)."""
+    lib = load_kernels()
+    if lib is None:
+        return None
+    n, c, h, width = x_shape
+    k_h, k_w = w.shape[-2:]
+    g = grad_out.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)  # [N, C, Ho, Wo]
+    taps = w.float().reshape(c, k_h * k_w).t().contiguous()  # [k_h * k_w, C]
+    grad_x = torch.empty((n, c, h, width), dtype=torch.bfloat16, memory_format=torch.channels_last)
+    rc = lib.dwconv_input_grad(
+        g.data_ptr(), taps.data_ptr(), grad_x.data_ptr(), n, c, h, width, g.shape[2], g.shape[3], k_h, k_w,
+        stride[0], stride[1], padding[0], padding[1], torch.get_num_threads(),
+    )
+    if rc == -2:
+        raise MemoryError(f"depthwise input gradient: out of memory for input {tuple(x_shape)}")
+    if rc != 0:
+        raise ValueError(f"depthwise input gradient: arguments out of range for input {tuple(x_shape)}, "
+                         f"weight {tuple(w.shape)}, stride {stride}, padding {padding}")
+    return grad_x
 
 
 class DWConv(nn.Module):

@@ -1,4 +1,4 @@
-"""The fused training-mode BatchNorm + SiLU kernel (bfloat16, channels last, AVX-512 CPUs)."""
+"""Our CPU training kernels (bfloat16, channels last, AVX-512): fused BatchNorm + SiLU, depthwise input gradient."""
 
 from __future__ import annotations
 
@@ -11,10 +11,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from activescrew.detection.models import cpu_kernels as ck
 from activescrew.detection.models import fused_bn_silu as fb
 from activescrew.detection.models.network_blocks import BN_EPS, BN_MOMENTUM, ConvBNAct
 
-CPU_LACKS = [f for f in fb.REQUIRED_CPU_FLAGS if f not in fb.cpu_flags()]
+CPU_LACKS = [f for f in ck.REQUIRED_CPU_FLAGS if f not in ck.cpu_flags()]
 needs_avx512_bf16 = pytest.mark.skipif(bool(CPU_LACKS), reason=f"this CPU lacks {CPU_LACKS}")
 
 
@@ -22,9 +23,9 @@ needs_avx512_bf16 = pytest.mark.skipif(bool(CPU_LACKS), reason=f"this CPU lacks 
 def fresh_kernel_state(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
     """A private kernel cache and a forgotten load, restored afterwards."""
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    fb._reset_for_tests()
+    ck._reset_for_tests()
     yield tmp_path / "activescrew" / "kernels"
-    fb._reset_for_tests()
+    ck._reset_for_tests()
 
 
 def _bn(channels: int, seed: int) -> nn.BatchNorm2d:
@@ -160,27 +161,27 @@ def test_conv_block_routes_only_bf16_channels_last_training_through_the_kernel()
 
 @needs_avx512_bf16
 def test_kernel_is_compiled_once_into_the_cache(fresh_kernel_state: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    assert fb.load_kernel() is not None and fb.unavailable_reason() is None
-    built = sorted(fresh_kernel_state.glob("bn_silu_bf16-*.so"))
+    assert ck.load_kernels() is not None and ck.unavailable_reason() is None
+    built = sorted(fresh_kernel_state.glob("activescrew_kernels-*.so"))
     assert len(built) == 1
-    fb._reset_for_tests()
+    ck._reset_for_tests()
 
     def no_build(*_args: object) -> None:
         raise AssertionError("compiled again although the cache holds the library")
 
-    monkeypatch.setattr(fb, "_build", no_build)
-    assert fb.load_kernel() is not None
+    monkeypatch.setattr(ck, "_build", no_build)
+    assert ck.load_kernels() is not None
 
 
 def test_missing_compiler_falls_back_to_pytorch_with_one_warning(
     fresh_kernel_state: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
-    monkeypatch.setattr(fb, "cpu_flags", lambda: set(fb.REQUIRED_CPU_FLAGS))
-    monkeypatch.setattr(fb, "_compiler", lambda: None)
-    with caplog.at_level(logging.WARNING, logger=fb.__name__):
-        assert fb.load_kernel() is None
-        assert fb.load_kernel() is None
-    assert "no C compiler" in str(fb.unavailable_reason())
+    monkeypatch.setattr(ck, "cpu_flags", lambda: set(ck.REQUIRED_CPU_FLAGS))
+    monkeypatch.setattr(ck, "_compiler", lambda: None)
+    with caplog.at_level(logging.WARNING, logger=ck.__name__):
+        assert ck.load_kernels() is None
+        assert ck.load_kernels() is None
+    assert "no C compiler" in str(ck.unavailable_reason())
     assert sum("not used" in r.getMessage() for r in caplog.records) == 1
     # training still works, on PyTorch's BatchNorm and SiLU
     block = ConvBNAct(8, 16, 1).to(memory_format=torch.channels_last).train()
@@ -193,23 +194,63 @@ def test_missing_compiler_falls_back_to_pytorch_with_one_warning(
 
 
 def test_cpu_without_avx512_bf16_is_named(fresh_kernel_state: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(fb, "cpu_flags", lambda: {"avx512f", "avx2"})
-    assert fb.load_kernel() is None
-    assert "avx512bw" in str(fb.unavailable_reason()) and "avx512_bf16" in str(fb.unavailable_reason())
+    monkeypatch.setattr(ck, "cpu_flags", lambda: {"avx512f", "avx2"})
+    assert ck.load_kernels() is None
+    assert "avx512bw" in str(ck.unavailable_reason()) and "avx512_bf16" in str(ck.unavailable_reason())
 
 
 def test_environment_variable_turns_the_kernel_off(fresh_kernel_state: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv(fb.DISABLE_ENV, "0")
-    assert fb.load_kernel() is None
-    assert fb.DISABLE_ENV in str(fb.unavailable_reason())
+    monkeypatch.setenv(ck.DISABLE_ENV, "0")
+    assert ck.load_kernels() is None
+    assert ck.DISABLE_ENV in str(ck.unavailable_reason())
     assert not list(fresh_kernel_state.glob("*.so"))
 
 
 def test_failed_compilation_leaves_no_library_behind(tmp_path: Path) -> None:
-    cc = fb._compiler()
+    cc = ck._compiler()
     if cc is None:
         pytest.skip("no C compiler")
     out = tmp_path / "kernels" / "broken.so"
-    with pytest.raises(RuntimeError, match="bn_silu_bf16.c"):
-        fb._build(cc, b"this is not C;\n", out)
+    with pytest.raises(RuntimeError, match="broken.c"):
+        ck._build(cc, {"broken.c": b"this is not C;\n"}, out)
     assert not out.exists() and not list(out.parent.iterdir())
+
+
+@needs_avx512_bf16
+@pytest.mark.parametrize(
+    ("channels", "size", "ksize", "stride", "padding"),
+    [
+        (16, (13, 12), 3, 2, 1),  # YOLOX's downsampling DWConv, odd height
+        (24, (9, 10), 3, 2, 1),  # a masked tail of 8 channels
+        (8, (11, 11), 5, 2, 2),
+        (32, (8, 7), 3, 1, 1),
+        (16, (10, 9), 3, 3, 0),
+    ],
+)
+def test_depthwise_input_gradient_kernel_matches_float32(
+    channels: int, size: tuple[int, int], ksize: int, stride: int, padding: int
+) -> None:
+    from activescrew.detection.models.network_blocks import _depthwise_input_grad_kernel
+
+    g = torch.Generator().manual_seed(channels + ksize)
+    x = torch.randn(2, channels, *size, generator=g).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+    w = torch.randn(channels, 1, ksize, ksize, generator=g).to(torch.bfloat16)
+    y = F.conv2d(x.float(), w.float(), None, stride, padding, 1, channels)
+    grad_out = torch.randn(y.shape, generator=g).to(torch.bfloat16)
+    x32 = x.float().requires_grad_()
+    F.conv2d(x32, w.float(), None, stride, padding, 1, channels).backward(grad_out.float())
+    assert x32.grad is not None
+    ours = _depthwise_input_grad_kernel(grad_out, w, x.shape, [stride, stride], [padding, padding])
+    assert ours is not None and ours.dtype == torch.bfloat16 and ours.shape == x.shape
+    # float32 sums of the same bf16 values, rounded to bf16 once
+    assert (ours.float() - x32.grad).abs().max() <= 2**-8 * x32.grad.abs().max()
+    torch.testing.assert_close(ours.float(), x32.grad.to(torch.bfloat16).float(), rtol=2**-7, atol=1e-2)
+
+
+@needs_avx512_bf16
+def test_depthwise_input_gradient_kernel_refuses_bad_arguments() -> None:
+    from activescrew.detection.models.network_blocks import _depthwise_input_grad_kernel
+
+    grad_out = torch.zeros(1, 8, 4, 4, dtype=torch.bfloat16)
+    with pytest.raises(ValueError, match="stride"):
+        _depthwise_input_grad_kernel(grad_out, torch.zeros(8, 1, 3, 3), torch.Size((1, 8, 8, 8)), [0, 2], [1, 1])
