@@ -277,3 +277,25 @@ def test_silu_is_in_place_only_without_autograd() -> None:
     out.sum().backward()
     assert leaf.grad is not None
     torch.testing.assert_close(leaf.grad, torch.sigmoid(before) * (1 + before * (1 - torch.sigmoid(before))))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_spp_repeated_pools_equal_the_separate_pools(dtype: torch.dtype) -> None:
+    from activescrew.detection.models.network_blocks import SPPBottleneck
+
+    spp = SPPBottleneck(16, 16).eval()
+    assert spp._chain_pool is not None
+    x = torch.randn(2, 8, 13, 11, generator=torch.Generator().manual_seed(0)).to(dtype)
+    x[0, 0, 6, 5] = 50.0  # one peak, spread to a 13 x 13 window by the largest pool
+    chained = [x]
+    for _ in spp.m:
+        chained.append(spp._chain_pool(chained[-1]))
+    separate = [x, *(pool(x) for pool in spp.m)]
+    assert all(torch.equal(a, b) for a, b in zip(chained, separate, strict=True))
+    assert SPPBottleneck(16, 16, kernel_sizes=(3, 7))._chain_pool is None  # 7 is not 3 twice
+    # the module's forward uses the chain and matches the separate pools through conv2
+    x16 = torch.randn(2, 16, 13, 11, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        hidden = spp.conv1(x16)
+        ref = spp.conv2(torch.cat([hidden, *(pool(hidden) for pool in spp.m)], dim=1))
+        assert torch.equal(spp(x16), ref)

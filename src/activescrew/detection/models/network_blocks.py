@@ -219,7 +219,12 @@ class ResLayer(nn.Module):
 
 
 class SPPBottleneck(nn.Module):
-    """Spatial pyramid pooling (max-pools of size 5, 9, 13 concatenated with the input)."""
+    """Spatial pyramid pooling (max-pools of size 5, 9, 13 concatenated with the input).
+
+    Sizes that grow by a constant step (5, 9, 13: steps of 4) are computed as repeated max-pools of the
+    first size (YOLOv5's SPPF): with stride 1 and -inf padding, pool9 = pool5 twice and pool13 = pool5
+    three times exactly, for a fraction of the comparisons.
+    """
 
     def __init__(
         self, in_ch: int, out_ch: int, kernel_sizes: tuple[int, ...] = (5, 9, 13), act: Activation = "silu"
@@ -229,10 +234,20 @@ class SPPBottleneck(nn.Module):
         self.conv1 = ConvBNAct(in_ch, hidden, 1, 1, act=act)
         self.m = nn.ModuleList([nn.MaxPool2d(k, stride=1, padding=k // 2) for k in kernel_sizes])
         self.conv2 = ConvBNAct(hidden * (len(kernel_sizes) + 1), out_ch, 1, 1, act=act)
+        first = kernel_sizes[0] if kernel_sizes else 0
+        chained = first % 2 == 1 and all(
+            k == first + i * (first - 1) for i, k in enumerate(kernel_sizes)
+        )
+        self._chain_pool = nn.MaxPool2d(first, stride=1, padding=first // 2) if chained and first > 1 else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.conv1(x)
-        return self.conv2(torch.cat([x, *(pool(x) for pool in self.m)], dim=1))
+        if self._chain_pool is None:
+            return self.conv2(torch.cat([x, *(pool(x) for pool in self.m)], dim=1))
+        pooled = [x]
+        for _ in self.m:
+            pooled.append(self._chain_pool(pooled[-1]))
+        return self.conv2(torch.cat(pooled, dim=1))
 
 
 class CSPLayer(nn.Module):
