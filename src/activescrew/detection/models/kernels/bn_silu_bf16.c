@@ -68,6 +68,20 @@ static inline __m512 silu_grad_ps(__m512 y) {
   return _mm512_fmadd_ps(_mm512_mul_ps(y, s), _mm512_sub_ps(_mm512_set1_ps(1.0f), s), s);
 }
 
+/* Adds a tile's two per-lane sums (channels c .. c+15) into a thread's partial sums [2, channels]. */
+static inline void add_tile_sums(double *part, int64_t channels, int64_t c, __m512 first, __m512 second) {
+  float f[16], g[16];
+  _mm512_storeu_ps(f, first);
+  _mm512_storeu_ps(g, second);
+  for (int j = 0; j < 16 && c + j < channels; j++) { part[c + j] += f[j]; part[channels + c + j] += g[j]; }
+}
+
+/* Adds the threads' partial sums [nthreads, 2, channels] into sums [2, channels], in thread order. */
+static inline void add_thread_sums(const double *parts, int nthreads, int64_t channels, double *sums) {
+  for (int t = 0; t < nthreads; t++)
+    for (int64_t i = 0; i < 2 * channels; i++) sums[i] += parts[(int64_t)t * 2 * channels + i];
+}
+
 /* Forward. Writes z = silu((x - mean) * invstd * gamma + beta), the batch mean and invstd (for the
  * backward pass) and updates the running statistics (unbiased variance) with the given momentum.
  * Returns 0, or -1 when memory ran out (nothing written then). */
@@ -101,15 +115,11 @@ int bn_silu_forward(const uint16_t *restrict x, uint16_t *restrict z, int64_t ro
           s = _mm512_add_ps(s, d);
           q = _mm512_fmadd_ps(d, d, q);
         }
-        float sf[16], qf[16];
-        _mm512_storeu_ps(sf, s);
-        _mm512_storeu_ps(qf, q);
-        for (int j = 0; j < 16 && c + j < channels; j++) { part[c + j] += sf[j]; part[channels + c + j] += qf[j]; }
+        add_tile_sums(part, channels, c, s, q);
       }
     }
   }
-  for (int t = 0; t < nthreads; t++)
-    for (int64_t c = 0; c < channels; c++) { sum[c] += parts[t * 2 * channels + c]; sumsq[c] += parts[t * 2 * channels + channels + c]; }
+  add_thread_sums(parts, nthreads, channels, sum);
   free(parts);
   for (int64_t c = 0; c < channels; c++) {
     double m = sum[c] / (double)rows;
@@ -175,15 +185,11 @@ int bn_silu_backward(const uint16_t *restrict x, const uint16_t *restrict gz, in
           s = _mm512_add_ps(s, gy);
           q = _mm512_fmadd_ps(gy, _mm512_sub_ps(xv, mu), q);
         }
-        float sf[16], qf[16];
-        _mm512_storeu_ps(sf, s);
-        _mm512_storeu_ps(qf, q);
-        for (int j = 0; j < 16 && c + j < channels; j++) { part[c + j] += sf[j]; part[channels + c + j] += qf[j]; }
+        add_tile_sums(part, channels, c, s, q);
       }
     }
   }
-  for (int t = 0; t < nthreads; t++)
-    for (int64_t c = 0; c < channels; c++) { sum[c] += parts[t * 2 * channels + c]; sum_x[c] += parts[t * 2 * channels + channels + c]; }
+  add_thread_sums(parts, nthreads, channels, sum);
   free(parts);
   for (int64_t c = 0; c < channels; c++) {
     grad_beta[c] = (float)sum[c];
