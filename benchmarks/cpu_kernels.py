@@ -14,11 +14,11 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
+from inference import interleaved_ms  # benchmarks/ is on sys.path when this runs as a script
 
 from activescrew.detection.models import cpu_kernels
 from activescrew.detection.models.fused_bn_silu import fused_bn_silu
@@ -28,18 +28,9 @@ BN_SHAPES = [(8, 16, 208, 208), (8, 32, 104, 104), (8, 64, 52, 52), (8, 128, 26,
 DW_SHAPES = [(8, 16, 208, 208), (8, 32, 104, 104), (8, 64, 52, 52), (8, 128, 26, 26)]
 
 
-def interleaved_ms(fns: dict[str, Callable[[], object]], runs: int, warmup: int) -> dict[str, float]:
-    """Median ms per function, timed round-robin so that load spikes hit every function alike."""
-    for fn in fns.values():
-        for _ in range(warmup):
-            fn()
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(runs):
-        for key, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            times[key].append((time.perf_counter() - t0) * 1e3)
-    return {k: statistics.median(v) for k, v in times.items()}
+def median_ms(fns: dict[str, Callable[[], object]], runs: int, warmup: int) -> dict[str, float]:
+    """Median ms per function over rounds timed round-robin (``inference.interleaved_ms``)."""
+    return {k: statistics.median(v) for k, v in interleaved_ms(fns, runs, warmup).items()}
 
 
 def channels_last_bf16(shape: tuple[int, ...], generator: torch.Generator) -> torch.Tensor:
@@ -60,7 +51,7 @@ def bn_silu_row(shape: tuple[int, int, int, int], runs: int, warmup: int) -> dic
         xin = x.detach().requires_grad_()
         fused_bn_silu(xin, bn).backward(grad)
 
-    return interleaved_ms({"pytorch": pytorch, "fused": fused}, runs, warmup)
+    return median_ms({"pytorch": pytorch, "fused": fused}, runs, warmup)
 
 
 def depthwise_row(shape: tuple[int, int, int, int], stride: int, runs: int, warmup: int) -> dict[str, float]:
@@ -82,7 +73,7 @@ def depthwise_row(shape: tuple[int, int, int, int], stride: int, runs: int, warm
     def ours() -> None:
         _depthwise_input_grad_kernel(grad, weight, x.shape, [stride, stride], [1, 1])
 
-    return interleaved_ms({"bf16": onednn_bf16, "fp32": onednn_fp32, "ours": ours}, runs, warmup)
+    return median_ms({"bf16": onednn_bf16, "fp32": onednn_fp32, "ours": ours}, runs, warmup)
 
 
 def main(argv: list[str] | None = None) -> int:
