@@ -15,6 +15,7 @@ import torch
 from activescrew.detection.engine.config import AugmentConfig, TrainConfig
 from activescrew.detection.engine.trainer import (
     ModelEMA,
+    TrainStep,
     load_state,
     lr_at,
     optimizer_from_flat,
@@ -174,3 +175,30 @@ def test_tiny_run_overfits(tmp_path: Path) -> None:
                     augment=AugmentConfig(mosaic_prob=0.0, hsv_prob=0.0, flip_prob=0.0))
     metrics = train(cfg, progress=False)
     assert metrics["mAP50"] >= 0.9, metrics
+
+
+def test_cpu_bf16_step_rounds_images_first_without_changing_the_loss() -> None:
+    """Under CPU bf16 autocast the stem conv sees bf16 images either way, so rounding them before
+    Focus's space-to-depth (what TrainStep does) gives the same losses, bit for bit."""
+    from activescrew.detection.engine.trainer import build_training
+
+    cfg = TrainConfig(model="yolox-nano", batch_size=2, img_size=96, device="cpu", precision="bf16")
+    rt = resolve_runtime(cfg)
+    model, _, _ = build_training(cfg, 2, rt)
+    images = torch.rand(2, 3, 96, 96, generator=torch.Generator().manual_seed(0)) * 255.0
+    images = images.contiguous(memory_format=torch.channels_last)
+    targets = [{"boxes": torch.tensor([[10.0, 12.0, 40.0, 44.0]]), "labels": torch.tensor([1])}] * 2
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        as_float = model(images, targets)
+    model.load_state_dict(state)  # the same running statistics for the second pass
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        as_bf16 = model(images.to(torch.bfloat16), targets)
+    assert as_float["total_loss"].dtype == torch.float32
+    for key in ("total_loss", "box_loss", "obj_loss", "cls_loss"):
+        assert torch.equal(as_float[key], as_bf16[key]), key
+    step = TrainStep(model, torch.optim.SGD(model.parameters(), lr=0.0), rt)
+    seen: list[torch.dtype] = []
+    model.backbone.register_forward_pre_hook(lambda _m, args: seen.append(args[0].dtype))
+    step(images, targets)
+    assert seen == [torch.bfloat16]

@@ -161,7 +161,10 @@ class TrainStep:
         self.scaler = torch.amp.GradScaler("cuda") if rt.amp_dtype is torch.float16 else None
 
     def __call__(self, images: Tensor, targets: list[dict[str, Tensor]]) -> dict[str, Tensor]:
-        images = images.to(self.rt.device, non_blocking=True)
+        # Under CPU bf16 autocast the stem conv rounds the images to bf16 anyway; rounding them first
+        # halves what the channels-last copy and Focus's space-to-depth move (the conv sees the same values).
+        dtype = torch.bfloat16 if self.rt.amp_dtype is torch.bfloat16 and self.rt.device.type == "cpu" else None
+        images = images.to(self.rt.device, dtype=dtype, non_blocking=True)
         if self.rt.channels_last:
             images = images.contiguous(memory_format=torch.channels_last)
         targets = [{k: v.to(self.rt.device) for k, v in t.items()} for t in targets]
