@@ -254,3 +254,31 @@ def test_depthwise_input_gradient_kernel_refuses_bad_arguments() -> None:
     grad_out = torch.zeros(1, 8, 4, 4, dtype=torch.bfloat16)
     with pytest.raises(ValueError, match="stride"):
         _depthwise_input_grad_kernel(grad_out, torch.zeros(8, 1, 3, 3), torch.Size((1, 8, 8, 8)), [0, 2], [1, 1])
+
+
+@needs_avx512_bf16
+def test_running_statistics_follow_pytorch_over_many_steps() -> None:
+    """Eval mode reads the running statistics: after 30 training steps on the same inputs, a block with the
+    kernel and one with PyTorch's ops hold the same statistics and give the same eval outputs."""
+    from activescrew.detection.models import network_blocks as nb
+
+    torch.manual_seed(0)
+    fused_block = ConvBNAct(16, 32, 3).to(memory_format=torch.channels_last).train()
+    pytorch_block = ConvBNAct(16, 32, 3).to(memory_format=torch.channels_last).train()
+    pytorch_block.load_state_dict(fused_block.state_dict())
+    for step in range(30):
+        x = torch.randn(4, 16, 12 + step % 5, 14) * (1 + step % 3) + 0.1 * step
+        x = x.contiguous(memory_format=torch.channels_last).requires_grad_()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = fused_block(x)
+            assert type(out.grad_fn).__name__ == "BatchNormSiLUBF16Backward"
+            with pytest.MonkeyPatch.context() as mp:
+                mp.setattr(nb, "fused_bn_silu_applies", lambda _x, _bn: False)
+                assert type(pytorch_block(x).grad_fn).__name__ != "BatchNormSiLUBF16Backward"
+    for name in ("running_mean", "running_var", "num_batches_tracked"):
+        torch.testing.assert_close(getattr(fused_block.bn, name), getattr(pytorch_block.bn, name), rtol=1e-5, atol=1e-6)
+    fused_block.eval()
+    pytorch_block.eval()
+    probe = torch.randn(2, 16, 12, 14).contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        torch.testing.assert_close(fused_block(probe), pytorch_block(probe), rtol=1e-5, atol=1e-5)
