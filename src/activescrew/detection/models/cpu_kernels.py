@@ -24,7 +24,8 @@ log = logging.getLogger(__name__)
 
 REQUIRED_CPU_FLAGS = ("avx512f", "avx512bw", "avx512vl", "avx512_bf16")
 DISABLE_ENV = "ACTIVESCREW_CPU_KERNELS"  # "0" turns the kernels off
-KERNEL_SOURCES = ("bn_silu_bf16.c", "dwconv_bf16.c")  # in kernels/
+KERNEL_SOURCES = ("bn_silu_bf16.c", "dwconv_bf16.c")  # in kernels/, compiled into one library
+KERNEL_HEADERS = ("bf16_avx512.h",)  # in kernels/, included by the sources
 COMPILE_FLAGS = ("-O3", "-march=native", "-fopenmp", "-fPIC", "-shared")
 COMPILE_TIMEOUT_S = 120.0
 
@@ -61,23 +62,25 @@ def _compiler_version(cc: str) -> str:
     return done.stdout.splitlines()[0] if done.stdout else ""
 
 
-def _build(cc: str, sources: dict[str, bytes], out: Path) -> None:
-    """Compile ``sources`` (file name -> C text) into the library ``out``, atomically: a half-written
-    library is never loaded."""
+def _build(cc: str, files: dict[str, bytes], out: Path) -> None:
+    """Compile the ``.c`` files of ``files`` (file name -> text; headers beside them) into the library
+    ``out``, atomically: a half-written library is never loaded."""
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
-        paths = []
-        for name, text in sources.items():
+        sources = []
+        for name, text in files.items():
             path = Path(tmp) / name
             path.write_bytes(text)
-            paths.append(str(path))
+            if name.endswith(".c"):
+                sources.append(str(path))
         lib = Path(tmp) / out.name
         done = subprocess.run(
-            [cc, *COMPILE_FLAGS, *paths, "-o", str(lib), "-lm"],
+            [cc, *COMPILE_FLAGS, *sources, "-o", str(lib), "-lm"],
             capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S, check=False,
         )
         if done.returncode != 0:
-            raise RuntimeError(f"{cc} failed on {', '.join(sources)}: {done.stderr.strip()[-800:]}")
+            names = ", ".join(n for n in files if n.endswith(".c"))
+            raise RuntimeError(f"{cc} failed on {names}: {done.stderr.strip()[-800:]}")
         os.replace(lib, out)
 
 
@@ -92,23 +95,24 @@ def _declare(lib: ctypes.CDLL) -> None:
 
 
 def _load() -> ctypes.CDLL:
-    missing = [f for f in REQUIRED_CPU_FLAGS if f not in cpu_flags()]
+    flags = cpu_flags()
+    missing = [f for f in REQUIRED_CPU_FLAGS if f not in flags]
     if missing:
         raise RuntimeError(f"this CPU lacks {', '.join(missing)}")
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler (cc or gcc) on PATH; `make setup` installs gcc")
     folder = resources.files("activescrew.detection.models").joinpath("kernels")
-    sources = {name: folder.joinpath(name).read_bytes() for name in KERNEL_SOURCES}
+    files = {name: folder.joinpath(name).read_bytes() for name in (*KERNEL_SOURCES, *KERNEL_HEADERS)}
     digest = hashlib.sha256()
-    for name, text in sources.items():
+    for name, text in files.items():
         digest.update(name.encode() + b"\0" + text)
     digest.update(" ".join(COMPILE_FLAGS).encode() + _compiler_version(cc).encode())
-    digest.update(" ".join(sorted(cpu_flags())).encode())
+    digest.update(" ".join(sorted(flags)).encode())
     out = kernel_cache_dir() / f"activescrew_kernels-{digest.hexdigest()[:16]}.so"
     if not out.exists():
         log.info("compiling activescrew's CPU training kernels into %s", out)
-        _build(cc, sources, out)
+        _build(cc, files, out)
     lib = ctypes.CDLL(str(out))
     _declare(lib)
     return lib

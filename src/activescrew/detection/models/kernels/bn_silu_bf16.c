@@ -15,31 +15,14 @@
  * Built at run time by activescrew.detection.models.fused_bn_silu with -march=native; the Python side
  * checks the CPU flags first, so the #error only fires when the compiler disagrees.
  */
-#if !defined(__AVX512F__) || !defined(__AVX512BW__) || !defined(__AVX512VL__) || !defined(__AVX512BF16__)
-#error "needs AVX512F, AVX512BW, AVX512VL and AVX512_BF16"
-#endif
+#include "bf16_avx512.h"
 
-#include <immintrin.h>
 #include <math.h>
 #include <omp.h>
-#include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
 #define TILE_ROWS 64
-
-static inline __mmask16 lane_mask(int64_t width) {
-  return width >= 16 ? (__mmask16)0xffff : (__mmask16)((1u << width) - 1u);
-}
-
-static inline __m512 load_bf16(const uint16_t *p, __mmask16 m) {
-  __m256i raw = _mm256_maskz_loadu_epi16(m, p);
-  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(raw), 16));
-}
-
-static inline void store_bf16(uint16_t *p, __m512 v, __mmask16 m) {
-  _mm256_mask_storeu_epi16(p, m, (__m256i)_mm512_cvtneps_pbh(v));
-}
 
 /* e^x, relative error about 2e-7 for |x| <= 88 (clamped outside; SiLU saturates long before). */
 static inline __m512 exp_ps(__m512 x) {

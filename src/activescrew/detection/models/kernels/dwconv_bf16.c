@@ -9,22 +9,9 @@
  * Layout: g is [N, Ho, Wo, C] and gx is [N, H, W, C] (channels last, contiguous); the weights come as
  * float32 [k_h * k_w, C] (tap-major). Built together with bn_silu_bf16.c; see that file.
  */
-#if !defined(__AVX512F__) || !defined(__AVX512BW__) || !defined(__AVX512VL__) || !defined(__AVX512BF16__)
-#error "needs AVX512F, AVX512BW, AVX512VL and AVX512_BF16"
-#endif
+#include "bf16_avx512.h"
 
-#include <immintrin.h>
-#include <stdint.h>
 #include <stdlib.h>
-
-static inline __mmask16 dw_lane_mask(int64_t width) {
-  return width >= 16 ? (__mmask16)0xffff : (__mmask16)((1u << width) - 1u);
-}
-
-static inline __m512 dw_load_bf16(const uint16_t *p, __mmask16 m) {
-  __m256i raw = _mm256_maskz_loadu_epi16(m, p);
-  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(raw), 16));
-}
 
 /* Returns 0, -1 when an argument is out of range (kernel height at most 16), -2 when memory ran out;
  * nothing is written on failure. */
@@ -65,17 +52,17 @@ int dwconv_input_grad(const uint16_t *restrict g, const float *restrict weight, 
       uint16_t *out = gx + ((b * height + ih) * width + iw) * channels;
       const int64_t *taps = col_tap + 2 * iw * k_w;
       for (int64_t c = 0; c < channels; c += 16) {
-        __mmask16 m = dw_lane_mask(channels - c);
+        __mmask16 m = lane_mask(channels - c);
         __m512 acc = _mm512_setzero_ps();
         for (int64_t i = 0; i < rows_in; i++) {
           const uint16_t *src_row = g + (b * out_h + row_oh[i]) * out_w * channels + c;
           const float *w_row = weight + row_kh[i] * k_w * channels + c;
           for (int64_t j = 0; j < col_count[iw]; j++) {
-            acc = _mm512_fmadd_ps(dw_load_bf16(src_row + taps[2 * j + 1] * channels, m),
+            acc = _mm512_fmadd_ps(load_bf16(src_row + taps[2 * j + 1] * channels, m),
                                   _mm512_maskz_loadu_ps(m, w_row + taps[2 * j] * channels), acc);
           }
         }
-        _mm256_mask_storeu_epi16(out + c, m, (__m256i)_mm512_cvtneps_pbh(acc));
+        store_bf16(out + c, acc, m);
       }
     }
   }
