@@ -4,6 +4,8 @@ Both get the same inputs and, for the loss-equality check, the same weights (the
 loaded into our model with strict=True) and the reference's SimOTA settings with the IoU loss.
 
     python benchmarks/train_step.py --model yolox-nano --batch 8 --img-size 416 --iters 10 [--json]
+
+Also timed: our default step with the opt-in CPU kernels (``TrainConfig.cpu_kernels``, off by default).
 """
 
 from __future__ import annotations
@@ -81,6 +83,7 @@ def main() -> None:
     from activescrew.detection.engine.config import TrainConfig
     from activescrew.detection.engine.trainer import Runtime, TrainStep, build_training, param_groups, resolve_runtime
     from activescrew.detection.losses import YOLOXLoss
+    from activescrew.detection.models.cpu_kernels import enable_kernels, load_kernels
 
     images, targets, ref_labels = make_inputs(args.batch, args.img_size)
     cfg = TrainConfig(model=args.model, batch_size=args.batch, img_size=args.img_size, device="cpu")
@@ -112,12 +115,22 @@ def main() -> None:
     default_rt = resolve_runtime(cfg)
     default_label = f"ours, default ({default_rt.amp_dtype or 'fp32'}, channels_last={default_rt.channels_last}, " \
         f"{cfg.box_loss})"
+    kernels_label = default_label[:-1] + ", --cpu-kernels)"
+    enable_kernels(True)
+    variants = [("ours, fp32", fp32, False), (default_label, default_rt, False)]
+    if load_kernels() is not None and default_rt.amp_dtype is torch.bfloat16:
+        variants.append((kernels_label, default_rt, True))
     fns: dict[str, object] = {"reference pixeltable-yolox, fp32": ref_step}
-    for label, rt in (("ours, fp32", fp32), (default_label, default_rt)):
+    for label, rt, kernels in variants:
         model, opt, _ = build_training(cfg, 2, rt)
         ema = ModelEMA(model, cfg.ema_decay) if cfg.ema else None
         step = TrainStep(model, opt, rt, ema)
-        fns[label] = lambda step=step: step(images, targets)
+
+        def run(step: TrainStep = step, kernels: bool = kernels) -> object:
+            enable_kernels(kernels)
+            return step(images, targets)
+
+        fns[label] = run
     med = interleaved(fns, args.iters)
     ref_s = med["reference pixeltable-yolox, fp32"]
     rows = list(med.items())
@@ -127,6 +140,8 @@ def main() -> None:
         "speedup_vs_reference": ref_s / float(result["s_per_iter"]),  # type: ignore[arg-type]
         "fp32_loss_reference": ref_loss["total_loss"], "fp32_loss_ours": our_loss["total_loss"],
         "fp32_loss_equal": equal, "threads": torch.get_num_threads(),
+        "s_per_iter_cpu_kernels": med.get(kernels_label),
+        "speedup_vs_reference_cpu_kernels": ref_s / med[kernels_label] if kernels_label in med else None,
         "model": args.model, "batch": args.batch, "img_size": args.img_size, "iters": args.iters,
     })
     if args.json:

@@ -19,13 +19,21 @@ CPU_LACKS = [f for f in ck.REQUIRED_CPU_FLAGS if f not in ck.cpu_flags()]
 needs_avx512_bf16 = pytest.mark.skipif(bool(CPU_LACKS), reason=f"this CPU lacks {CPU_LACKS}")
 
 
+@pytest.fixture(autouse=True)
+def kernels_on() -> Iterator[None]:
+    """The kernels are off by default; these tests turn them on, and off again afterwards."""
+    ck.enable_kernels(True)
+    yield
+    ck.enable_kernels(False)
+
+
 @pytest.fixture
 def fresh_kernel_state(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
-    """A private kernel cache and a forgotten load, restored afterwards."""
+    """A private kernel cache and a forgotten load (kernels turned on), restored afterwards."""
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    ck._reset_for_tests()
+    ck._reset_for_tests(enabled=True)
     yield tmp_path / "activescrew" / "kernels"
-    ck._reset_for_tests()
+    ck._reset_for_tests(enabled=True)
 
 
 def _bn(channels: int, seed: int) -> nn.BatchNorm2d:
@@ -164,7 +172,7 @@ def test_kernel_is_compiled_once_into_the_cache(fresh_kernel_state: Path, monkey
     assert ck.load_kernels() is not None and ck.unavailable_reason() is None
     built = sorted(fresh_kernel_state.glob("activescrew_kernels-*.so"))
     assert len(built) == 1
-    ck._reset_for_tests()
+    ck._reset_for_tests(enabled=True)
 
     def no_build(*_args: object) -> None:
         raise AssertionError("compiled again although the cache holds the library")
@@ -199,11 +207,37 @@ def test_cpu_without_avx512_bf16_is_named(fresh_kernel_state: Path, monkeypatch:
     assert "avx512bw" in str(ck.unavailable_reason()) and "avx512_bf16" in str(ck.unavailable_reason())
 
 
-def test_environment_variable_turns_the_kernel_off(fresh_kernel_state: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv(ck.DISABLE_ENV, "0")
+def test_kernels_are_off_unless_turned_on(fresh_kernel_state: Path) -> None:
+    ck.enable_kernels(False)
     assert ck.load_kernels() is None
-    assert ck.DISABLE_ENV in str(ck.unavailable_reason())
-    assert not list(fresh_kernel_state.glob("*.so"))
+    assert ck.unavailable_reason() == ck.OFF_REASON
+    assert not list(fresh_kernel_state.glob("*.so"))  # nothing compiled either
+    block = ConvBNAct(8, 16, 1).to(memory_format=torch.channels_last).train()
+    x = torch.randn(2, 8, 6, 6).contiguous(memory_format=torch.channels_last).requires_grad_()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert type(block(x).grad_fn).__name__ != "BatchNormSiLUBF16Backward"
+
+
+@needs_avx512_bf16
+@pytest.mark.parametrize("configured", [False, True])
+def test_training_uses_the_kernels_only_when_configured(
+    configured: bool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from activescrew.detection.engine.trainer import train
+
+    from .test_det_train import make_squares, small_cfg
+
+    ck.enable_kernels(not configured)  # train() sets it from the config, whatever it was before
+    calls = []
+    original = fb.BatchNormSiLUBF16.apply
+    monkeypatch.setattr(fb.BatchNormSiLUBF16, "apply", lambda *a: calls.append(1) or original(*a))
+    data = make_squares(tmp_path / "data", n=2, size=64)
+    cfg = small_cfg(data, tmp_path / "run", epochs=1, batch_size=2, img_size=64, precision="bf16",
+                    multiscale_range=0, cpu_kernels=configured)
+    train(cfg, progress=False)
+    assert ck.kernels_enabled() is configured
+    assert bool(calls) is configured
+    assert '"cpu_kernels": ' + ("true" if configured else "false") in (tmp_path / "run" / "config.json").read_text()
 
 
 def test_failed_compilation_leaves_no_library_behind(tmp_path: Path) -> None:

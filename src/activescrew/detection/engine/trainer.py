@@ -39,6 +39,7 @@ from activescrew.detection.data.dataset import (
 )
 from activescrew.detection.engine.config import TrainConfig
 from activescrew.detection.losses import YOLOXLoss
+from activescrew.detection.models.cpu_kernels import enable_kernels
 
 log = logging.getLogger(__name__)
 STATE_FORMAT = "activescrew-train-state"
@@ -378,6 +379,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
     rt = resolve_runtime(cfg)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    enable_kernels(cfg.cpu_kernels)
     if rt.world_size > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if rt.device.type == "cuda" else "gloo")
     if rt.device.type == "cuda":

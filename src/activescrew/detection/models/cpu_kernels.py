@@ -3,8 +3,10 @@
 ``kernels/*.c``: BatchNorm + SiLU forward and backward in one pass pair (``fused_bn_silu``) and the input
 gradient of depthwise convs (``network_blocks.StridedDepthwiseConvBF16``). They need AVX-512 (F, BW, VL)
 with AVX512_BF16 and a C compiler; they are built with ``-march=native`` into
-``$XDG_CACHE_HOME/activescrew/kernels`` (``~/.cache`` by default). Where either is missing, or
-``ACTIVESCREW_CPU_KERNELS=0`` is set, training uses PyTorch's ops and says why once in the log.
+``$XDG_CACHE_HOME/activescrew/kernels`` (``~/.cache`` by default). They are off unless turned on
+(``enable_kernels(True)``; ``TrainConfig.cpu_kernels``, ``activescrew train --cpu-kernels``): in seven
+paired fine-tunes the runs with them evaluated worse (docs/detector.md). Where they are on but cannot
+run, training uses PyTorch's ops and says why once in the log.
 """
 
 from __future__ import annotations
@@ -23,7 +25,6 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 REQUIRED_CPU_FLAGS = ("avx512f", "avx512bw", "avx512vl", "avx512_bf16")
-DISABLE_ENV = "ACTIVESCREW_CPU_KERNELS"  # "0" turns the kernels off
 KERNEL_SOURCES = ("bn_silu_bf16.c", "dwconv_bf16.c")  # in kernels/, compiled into one library
 KERNEL_HEADERS = ("bf16_avx512.h",)  # in kernels/, included by the sources
 COMPILE_FLAGS = ("-O3", "-march=native", "-fopenmp", "-fPIC", "-shared")
@@ -33,6 +34,19 @@ _lock = threading.Lock()
 _library: ctypes.CDLL | None = None
 _unavailable: str | None = None
 _tried = False
+_enabled = False
+OFF_REASON = "not turned on (TrainConfig.cpu_kernels, activescrew train --cpu-kernels)"
+
+
+def enable_kernels(enabled: bool) -> None:
+    """Use our kernels in this process's bf16 CPU training (True) or PyTorch's ops (False, the default)."""
+    global _enabled
+    _enabled = bool(enabled)
+
+
+def kernels_enabled() -> bool:
+    """Whether ``enable_kernels(True)`` was called (whether they can run is ``load_kernels``'s answer)."""
+    return _enabled
 
 
 def cpu_flags() -> set[str]:
@@ -119,19 +133,19 @@ def _load() -> ctypes.CDLL:
 
 
 def load_kernels() -> ctypes.CDLL | None:
-    """The compiled kernels, built on first use; None where they cannot run here (``unavailable_reason``)."""
+    """The compiled kernels, built on first use; None when they are not turned on (``enable_kernels``) or
+    cannot run here (``unavailable_reason``)."""
     global _library, _unavailable, _tried
+    if not _enabled:
+        return None
     if _tried:
         return _library
     with _lock:
         if not _tried:
-            if os.environ.get(DISABLE_ENV, "1") == "0":
-                _unavailable = f"turned off by {DISABLE_ENV}=0"
-            else:
-                try:
-                    _library = _load()
-                except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
-                    _unavailable = str(exc)
+            try:
+                _library = _load()
+            except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+                _unavailable = str(exc)
             if _unavailable is not None:
                 log.warning("activescrew's CPU training kernels are not used (%s); training uses PyTorch's ops",
                             _unavailable)
@@ -141,10 +155,10 @@ def load_kernels() -> ctypes.CDLL | None:
 
 def unavailable_reason() -> str | None:
     """Why the kernels are not used (None when they are, or before the first ``load_kernels``)."""
-    return _unavailable
+    return _unavailable if _enabled else OFF_REASON
 
 
-def _reset_for_tests() -> None:
-    global _library, _unavailable, _tried
+def _reset_for_tests(enabled: bool = False) -> None:
+    global _library, _unavailable, _tried, _enabled
     with _lock:
-        _library, _unavailable, _tried = None, None, False
+        _library, _unavailable, _tried, _enabled = None, None, False, enabled
