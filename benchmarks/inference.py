@@ -5,6 +5,9 @@ Backends per model and input size, all with the same (random, seeded) weights:
   * ours eager fp32 fused   - BatchNorm folded into the convs (what ``Detector`` runs by default)
   * ours bf16 channels_last - fused, CPU bf16 autocast, NHWC
   * ONNX Runtime            - ``export_onnx`` file, CPUExecutionProvider
+  * ONNX Runtime int8       - the same file through ``quantize_onnx`` (default ``QuantizeConfig``), calibrated
+                              on synthetic scenes: a speed figure only, the weights are random (accuracy of
+                              int8 models is in benchmarks/quantization.py)
   * reference eager fp32    - pixeltable-yolox ``YoloxModule`` forward
 
 Prints a Markdown table of median (and min) milliseconds over ``--runs`` rounds after ``--warmup`` runs;
@@ -27,6 +30,7 @@ from collections.abc import Callable
 from contextlib import nullcontext
 from pathlib import Path
 
+import numpy as np
 import torch
 
 
@@ -43,6 +47,22 @@ def interleaved_ms(fns: dict[str, Callable[[], object]], runs: int, warmup: int)
             fn()
             times[key].append((time.perf_counter() - t0) * 1e3)
     return times
+
+
+def synthetic_scenes(n: int, seed: int = 0) -> list[np.ndarray]:
+    """Grey 480 x 640 RGB scenes with coloured discs, to calibrate int8 scales for timing runs."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    scenes = []
+    for _ in range(n):
+        img = np.full((480, 640, 3), int(rng.integers(60, 200)), np.uint8)
+        for _ in range(20):
+            centre = (int(rng.integers(0, 640)), int(rng.integers(0, 480)))
+            colour = tuple(int(v) for v in rng.integers(0, 256, 3))
+            cv2.circle(img, centre, int(rng.integers(5, 40)), colour, -1)
+        scenes.append(img)
+    return scenes
 
 
 def reference_model(name: str, num_classes: int) -> torch.nn.Module:
@@ -66,12 +86,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2, help="torch and ONNX Runtime intra-op threads")
     parser.add_argument("--num-classes", type=int, default=2)
     parser.add_argument("--no-reference", action="store_true", help="skip pixeltable-yolox")
+    parser.add_argument("--no-int8", action="store_true", help="skip the int8 ONNX model")
     parser.add_argument("--json", action="store_true", help="also print the rows as JSON")
     args = parser.parse_args(argv)
 
     from activescrew.detection.detector import OnnxModel
     from activescrew.detection.export import export_onnx
     from activescrew.detection.models import build_model, fused_for_inference
+    from activescrew.detection.quantize import quantize_onnx
 
     torch.set_num_threads(args.threads)
     bf16_ok = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
@@ -91,6 +113,10 @@ def main(argv: list[str] | None = None) -> int:
                 x_cl = x.contiguous(memory_format=torch.channels_last)
                 onnx_path = export_onnx(ours, Path(tmp) / f"{name}-{size}.onnx", input_size=(size, size))
                 ort = OnnxModel(onnx_path, num_threads=args.threads)
+                ort_int8 = None
+                if not args.no_int8:
+                    int8_path = quantize_onnx(onnx_path, Path(tmp) / f"{name}-{size}-int8.onnx", synthetic_scenes(8))
+                    ort_int8 = OnnxModel(int8_path, num_threads=args.threads)
 
                 def run(
                     model: torch.nn.Module, inp: torch.Tensor, bf16: bool = False
@@ -109,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
                 if bf16_ok:
                     fns["bf16_channels_last"] = run(fused_cl, x_cl, True)
                 fns["onnxruntime"] = lambda ort=ort, x=x: ort(x)
+                if ort_int8 is not None:
+                    fns["onnxruntime_int8"] = lambda ort_int8=ort_int8, x=x: ort_int8(x)
                 if ref is not None:
                     fns["reference"] = run(ref, x)
                 times = interleaved_ms(fns, args.runs, args.warmup)
@@ -119,6 +147,10 @@ def main(argv: list[str] | None = None) -> int:
                 if ref is not None:
                     row["reference_over_ort"] = statistics.median(
                         r / o for r, o in zip(times["reference"], times["onnxruntime"], strict=True)
+                    )
+                if ref is not None and ort_int8 is not None:
+                    row["reference_over_ort_int8"] = statistics.median(
+                        r / o for r, o in zip(times["reference"], times["onnxruntime_int8"], strict=True)
                     )
                 rows.append(row)
                 print(f"done {name} {size}", file=sys.stderr, flush=True)
@@ -131,9 +163,11 @@ def main(argv: list[str] | None = None) -> int:
         ("bf16_channels_last_ms", "ours bf16 + channels_last"),
         ("onnxruntime_ms", "ONNX Runtime"),
         ("onnxruntime_min_ms", "ONNX Runtime (min)"),
+        ("onnxruntime_int8_ms", "ONNX Runtime int8"),
         ("reference_ms", "reference eager fp32"),
         ("reference_min_ms", "reference (min)"),
         ("reference_over_ort", "reference / ORT"),
+        ("reference_over_ort_int8", "reference / ORT int8"),
     ]
     cols = [c for c in cols if any(c[0] in r for r in rows)]
     print(f"\nmedian ms, batch 1, {args.threads} threads, {args.runs} rounds after {args.warmup} warm-up\n")
@@ -144,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         for key, _ in cols:
             v = r.get(key, "")
             cells.append(
-                f"{v:.2f}x" if key == "reference_over_ort" else f"{v:.1f}" if isinstance(v, float) else str(v)
+                f"{v:.2f}x" if key.startswith("reference_over") else f"{v:.1f}" if isinstance(v, float) else str(v)
             )
         print("| " + " | ".join(cells) + " |")
     if args.json:

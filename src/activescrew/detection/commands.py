@@ -56,6 +56,8 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
     p("--threads", type=int, help="torch CPU threads (default: torch's)")
     p("--channel-order", choices=["rgb", "bgr"], help="input channel order (default rgb; bgr for official weights)")
     p("--no-ema", action="store_true", help="do not keep an EMA of the weights")
+    p("--cpu-kernels", action="store_true",
+      help="bf16 CPU training with our C kernels: faster steps, but paired runs evaluated worse (default off)")
     p("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -66,6 +68,8 @@ def run_train(args: argparse.Namespace) -> int:
     given = {field: getattr(args, flag) for flag, field in _TRAIN_FLAGS.items() if getattr(args, flag) is not None}
     if args.no_ema:
         given["ema"] = False
+    if args.cpu_kernels:
+        given["cpu_kernels"] = True
     if args.resume:
         run = Path(args.resume)
         if not (run / "config.json").is_file():
@@ -194,19 +198,69 @@ def run_detect(args: argparse.Namespace) -> int:
 
 
 def configure_export(parser: argparse.ArgumentParser) -> None:
+    from activescrew.detection.quantize import QuantizeConfig
+
+    q = QuantizeConfig()
     p = parser.add_argument
     p("--weights", required=True, help="our checkpoint (.safetensors/.json stem)")
     p("--onnx", required=True, help="output .onnx file")
     p("--img-size", type=int, help="square input size, px (default: the checkpoint's)")
     p("--opset", type=int, default=18, help="ONNX opset (default 18)")
+    p("--int8", action="store_true",
+      help="write an int8 model (ONNX Runtime static quantisation, calibrated on --calib); needs --calib")
+    p("--calib", metavar="DATA", help="dataset folder whose training images calibrate the int8 scales")
+    p("--calib-images", type=int, default=q.max_calibration_images,
+      help=f"calibration images used at most (default {q.max_calibration_images})")
+    p("--calib-method", choices=["minmax", "percentile", "entropy"], default=q.calibration_method,
+      help=f"activation range calibration (default {q.calibration_method}; the others take minutes)")
+    p("--float-modules", nargs="*", default=list(q.float_modules), metavar="MODULE",
+      help="modules kept in float32 in the int8 model (default: " + " ".join(q.float_modules) + ")")
+    p("--check-images", type=int, default=32,
+      help="held-out images of --calib on which int8 and float32 detections are compared (default 32)")
+    p("--min-agreement", type=float, default=0.9,
+      help="warn when fewer of the float32 detections are found again in int8 (default 0.9)")
 
 
 def run_export(args: argparse.Namespace) -> int:
+    import tempfile
+
     from activescrew.detection.export import export_onnx
 
     size = (args.img_size, args.img_size) if args.img_size else None
-    path = export_onnx(args.weights, args.onnx, input_size=size, opset=args.opset)
-    print(f"wrote {path}")
+    if not args.int8:
+        if args.calib:
+            raise SystemExit("--calib is only used with --int8")
+        path = export_onnx(args.weights, args.onnx, input_size=size, opset=args.opset)
+        print(f"wrote {path}")
+        return 0
+    from activescrew.detection.quantize import (
+        QuantizeConfig,
+        calibration_images_from_dataset,
+        compare_detections,
+        quantize_onnx,
+    )
+
+    if not args.calib:
+        raise SystemExit("--int8 needs --calib DATA: a dataset folder with images like the deployment's")
+    cfg = QuantizeConfig(calibration_method=args.calib_method, float_modules=tuple(args.float_modules),
+                         max_calibration_images=args.calib_images)
+    images = calibration_images_from_dataset(args.calib, args.calib_images)
+    with tempfile.TemporaryDirectory(prefix="activescrew-export-") as tmp:
+        fp32 = export_onnx(args.weights, Path(tmp) / "fp32.onnx", input_size=size, opset=args.opset)
+        path = quantize_onnx(fp32, args.onnx, images, cfg)
+        print(f"wrote {path} (int8, calibrated on {len(images)} images of {args.calib})")
+        try:
+            held_out = calibration_images_from_dataset(args.calib, args.check_images, split="val")
+        except ValueError as err:
+            print(f"int8 not checked against float32: {err}", file=sys.stderr)
+            return 0
+        agree = compare_detections(fp32, path, held_out)
+    print(f"int8 against float32 on {agree.images} held-out images: {agree.found_again:.0%} of the "
+          f"{agree.float_detections} float32 detections (score >= 0.25) found again at IoU >= {agree.match_iou}, "
+          f"{agree.extra:.0%} of the int8 detections extra")
+    if agree.found_again < args.min_agreement:
+        print(f"warning: below {args.min_agreement:.0%}; this model loses accuracy in int8. Keep more of it in "
+              "float32 (--float-modules, e.g. add 'head'), or use the float32 export", file=sys.stderr)
     return 0
 
 
