@@ -58,13 +58,17 @@ def _case(shape: tuple[int, int, int, int], seed: int) -> tuple[torch.Tensor, to
 def _float64_reference(
     x: torch.Tensor, grad: torch.Tensor, bn: nn.BatchNorm2d
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """silu(batch_norm(x)) in float64 on the same bf16 values: output, input/weight/bias gradients,
+    """silu(batch_norm(x)) in float64 on the same bf16 values, with the BatchNorm output and the SiLU
+    gradient rounded to bf16 where PyTorch's bf16 ops round them: output, input/weight/bias gradients,
     running mean and variance after the step."""
     x64 = x.double().requires_grad_()
     w64 = bn.weight.detach().double().requires_grad_()
     b64 = bn.bias.detach().double().requires_grad_()
     rm, rv = bn.running_mean.double().clone(), bn.running_var.double().clone()  # type: ignore[union-attr]
-    z = F.silu(F.batch_norm(x64, rm, rv, w64, b64, True, BN_MOMENTUM, BN_EPS))
+    y = F.batch_norm(x64, rm, rv, w64, b64, True, BN_MOMENTUM, BN_EPS)
+    y_bf16 = y + (y.to(torch.bfloat16).double() - y).detach()  # rounded forward, identity backward
+    y_bf16.register_hook(lambda g: g.to(torch.bfloat16).double())  # the SiLU gradient, rounded
+    z = F.silu(y_bf16)
     z.backward(grad.double())
     assert x64.grad is not None and w64.grad is not None and b64.grad is not None
     return z.detach(), x64.grad, w64.grad, b64.grad, rm, rv
@@ -90,7 +94,8 @@ def test_fused_matches_float64_batchnorm_silu(shape: tuple[int, int, int, int]) 
     z.backward(grad)
     assert xin.grad is not None and bn.weight.grad is not None and bn.bias.grad is not None
 
-    # the output and the input gradient are rounded to bf16 once (relative 2^-8), from float32 arithmetic
+    # against the reference with PyTorch's two roundings: the output and the input gradient are then
+    # rounded to bf16 once more (relative 2^-8), from float32 arithmetic
     assert (z.double() - z_ref).abs().max() <= 2**-8 * z_ref.abs().max()
     assert (xin.grad.double() - gx_ref).abs().max() <= 2**-7 * gx_ref.abs().max()
     torch.testing.assert_close(bn.weight.grad.double(), gw_ref, rtol=1e-4, atol=1e-4 * float(gw_ref.abs().max()))

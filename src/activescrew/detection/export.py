@@ -81,6 +81,19 @@ def export_onnx(
         entry = proto.metadata_props.add()
         entry.key, entry.value = ONNX_META_KEY, json.dumps(info, sort_keys=True)
         onnx.checker.check_model(proto)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return save_onnx_atomically(proto, out)
+
+
+def save_onnx_atomically(proto: Any, out_path: str | os.PathLike[str]) -> Path:
+    """Write an ONNX ModelProto to ``out_path`` through a temporary file beside it (no partial file)."""
+    import onnx
+
+    out = Path(out_path)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    try:
         onnx.save(proto, str(tmp))
         os.replace(tmp, out)
     finally:

@@ -101,7 +101,7 @@ def quantize_onnx(
     from onnxruntime import quantization as q
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from activescrew.detection.export import ONNX_META_KEY, read_onnx_meta
+    from activescrew.detection.export import ONNX_META_KEY, read_onnx_meta, save_onnx_atomically
 
     cfg = config or QuantizeConfig()
     if cfg.calibration_method not in ("minmax", "percentile", "entropy"):
@@ -158,14 +158,7 @@ def quantize_onnx(
         for entry in proto.metadata_props:
             if entry.key == ONNX_META_KEY:
                 entry.value = json.dumps(info, sort_keys=True)
-        tmp_out = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-        try:
-            onnx.save(proto, str(tmp_out))
-            os.replace(tmp_out, out)
-        finally:
-            if tmp_out.exists():
-                tmp_out.unlink()
-    return out
+    return save_onnx_atomically(proto, out)
 
 
 def calibration_images_from_dataset(root: str | os.PathLike[str], limit: int, seed: int = 0,

@@ -70,7 +70,7 @@ class TrainConfig:
     channel_order: str = "rgb"  # input channel order the checkpoint expects ("bgr" for official weights)
     threads: int | None = None  # torch CPU threads; None = torch's default
     cpu_kernels: bool = False  # our fused BatchNorm+SiLU and depthwise-gradient C kernels for bf16 CPU
-    # training: about 1.2x faster steps, off because paired fine-tunes with them evaluated worse (docs/detector.md)
+    # training: 6-9 % faster steps, off because paired fine-tunes with them evaluated worse (docs/detector.md)
 
     def __post_init__(self) -> None:
         if self.img_size % 32 or self.img_size <= 0:

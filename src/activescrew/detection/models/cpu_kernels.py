@@ -4,8 +4,8 @@
 gradient of depthwise convs (``network_blocks.StridedDepthwiseConvBF16``). They need AVX-512 (F, BW, VL)
 with AVX512_BF16 and a C compiler; they are built with ``-march=native`` into
 ``$XDG_CACHE_HOME/activescrew/kernels`` (``~/.cache`` by default). They are off unless turned on
-(``enable_kernels(True)``; ``TrainConfig.cpu_kernels``, ``activescrew train --cpu-kernels``): in seven
-paired fine-tunes the runs with them evaluated worse (docs/detector.md). Where they are on but cannot
+(``enable_kernels(True)``; ``TrainConfig.cpu_kernels``, ``activescrew train --cpu-kernels``): in paired
+fine-tunes the runs with them evaluated worse (docs/detector.md). Where they are on but cannot
 run, training uses PyTorch's ops and says why once in the log.
 """
 

@@ -10,7 +10,10 @@
  * Layout: x is [rows, C] with rows = N*H*W (channels last). Statistics accumulate in float32 over tiles
  * of 64 rows and in double across tiles and threads (in thread order, so runs repeat exactly), on values shifted by the first row (no cancellation when the
  * mean is large against the spread). All arithmetic is float32; results are rounded to bfloat16 to
- * nearest even.
+ * nearest even. The BatchNorm output is rounded to bf16 before SiLU, and the SiLU gradient before the
+ * BatchNorm backward, at the same two points as PyTorch's bf16 ops: without those two roundings the
+ * kernel was closer to float64 per call, yet the network's gradients were unstable (norms up to 10x
+ * float32's on some batches) and the trained models evaluated worse (docs/detector.md, Runtime).
  *
  * Built at run time by activescrew.detection.models.fused_bn_silu with -march=native; the Python side
  * checks the CPU flags first, so the #error only fires when the compiler disagrees.
@@ -38,6 +41,11 @@ static inline __m512 exp_ps(__m512 x) {
   p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f));
   p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f));
   return _mm512_scalef_ps(p, n);
+}
+
+/* v rounded to the nearest bf16, kept in float32. */
+static inline __m512 round_bf16_ps(__m512 v) {
+  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32((__m256i)_mm512_cvtneps_pbh(v)), 16));
 }
 
 static inline __m512 sigmoid_ps(__m512 y) {
@@ -121,8 +129,8 @@ int bn_silu_forward(const uint16_t *restrict x, uint16_t *restrict z, int64_t ro
   for (int64_t r = 0; r < rows; r++) {
     for (int64_t c = 0; c < channels; c += 16) {
       __mmask16 m = lane_mask(channels - c);
-      __m512 y = _mm512_fmadd_ps(load_bf16(x + r * channels + c, m), _mm512_maskz_loadu_ps(m, scale + c),
-                                 _mm512_maskz_loadu_ps(m, bias + c));
+      __m512 y = round_bf16_ps(_mm512_fmadd_ps(load_bf16(x + r * channels + c, m), _mm512_maskz_loadu_ps(m, scale + c),
+                                 _mm512_maskz_loadu_ps(m, bias + c)));
       store_bf16(z + r * channels + c, _mm512_mul_ps(y, sigmoid_ps(y)), m);
     }
   }
@@ -164,7 +172,7 @@ int bn_silu_backward(const uint16_t *restrict x, const uint16_t *restrict gz, in
         __m512 mu = _mm512_maskz_loadu_ps(m, mean + c), s = _mm512_setzero_ps(), q = _mm512_setzero_ps();
         for (int64_t r = r0; r < r1; r++) {
           __m512 xv = load_bf16(x + r * channels + c, m);
-          __m512 gy = _mm512_mul_ps(load_bf16(gz + r * gz_stride + c, m), silu_grad_ps(_mm512_fmadd_ps(xv, sc, bi)));
+          __m512 gy = round_bf16_ps(_mm512_mul_ps(load_bf16(gz + r * gz_stride + c, m), silu_grad_ps(round_bf16_ps(_mm512_fmadd_ps(xv, sc, bi)))));
           s = _mm512_add_ps(s, gy);
           q = _mm512_fmadd_ps(gy, _mm512_sub_ps(xv, mu), q);
         }
@@ -186,8 +194,8 @@ int bn_silu_backward(const uint16_t *restrict x, const uint16_t *restrict gz, in
     for (int64_t c = 0; c < channels; c += 16) {
       __mmask16 m = lane_mask(channels - c);
       __m512 xv = load_bf16(x + r * channels + c, m);
-      __m512 y = _mm512_fmadd_ps(xv, _mm512_maskz_loadu_ps(m, scale + c), _mm512_maskz_loadu_ps(m, bias + c));
-      __m512 gy = _mm512_mul_ps(load_bf16(gz + r * gz_stride + c, m), silu_grad_ps(y));
+      __m512 y = round_bf16_ps(_mm512_fmadd_ps(xv, _mm512_maskz_loadu_ps(m, scale + c), _mm512_maskz_loadu_ps(m, bias + c)));
+      __m512 gy = round_bf16_ps(_mm512_mul_ps(load_bf16(gz + r * gz_stride + c, m), silu_grad_ps(y)));
       __m512 centred = _mm512_sub_ps(xv, _mm512_maskz_loadu_ps(m, mean + c));
       __m512 t = _mm512_sub_ps(_mm512_sub_ps(gy, _mm512_maskz_loadu_ps(m, a + c)),
                                _mm512_mul_ps(centred, _mm512_maskz_loadu_ps(m, b + c)));
