@@ -174,7 +174,14 @@ def test_conv_block_routes_only_bf16_channels_last_training_through_the_kernel()
 
 @needs_avx512_bf16
 def test_kernel_is_compiled_once_into_the_cache(fresh_kernel_state: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    fresh_kernel_state.mkdir(parents=True)
+    stale = [fresh_kernel_state / "activescrew_kernels-0123456789abcdef.so", fresh_kernel_state / "bn_silu_bf16-0.so"]
+    for path in stale:
+        path.write_bytes(b"an older version's build")
+    keep = fresh_kernel_state / "notes.txt"
+    keep.write_text("not ours")
     assert ck.load_kernels() is not None and ck.unavailable_reason() is None
+    assert not any(p.exists() for p in stale) and keep.exists()  # older builds pruned, nothing else
     built = sorted(fresh_kernel_state.glob("activescrew_kernels-*.so"))
     assert len(built) == 1
     ck._reset_for_tests(enabled=True)

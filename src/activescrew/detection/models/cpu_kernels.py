@@ -11,6 +11,7 @@ run, training uses PyTorch's ops and says why once in the log.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import logging
@@ -98,6 +99,19 @@ def _build(cc: str, files: dict[str, bytes], out: Path) -> None:
         os.replace(lib, out)
 
 
+STALE_BUILD_PATTERNS = ("activescrew_kernels-*.so", "bn_silu_bf16-*.so")  # this and earlier versions' names
+
+
+def _remove_stale_builds(current: Path) -> None:
+    """Delete the cache's libraries built from other kernel versions (one per source change otherwise
+    piles up). A process that has one loaded keeps its mapping; one that loads it later rebuilds."""
+    for pattern in STALE_BUILD_PATTERNS:
+        for old in current.parent.glob(pattern):
+            if old != current:
+                with contextlib.suppress(OSError):  # e.g. already removed by another process
+                    old.unlink()
+
+
 def _declare(lib: ctypes.CDLL) -> None:
     p, i64, f32, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float, ctypes.c_int
     lib.bn_silu_forward.argtypes = [p, p, i64, i64, p, p, f32, f32, p, p, p, p, i32]
@@ -127,6 +141,7 @@ def _load() -> ctypes.CDLL:
     if not out.exists():
         log.info("compiling activescrew's CPU training kernels into %s", out)
         _build(cc, files, out)
+        _remove_stale_builds(out)
     lib = ctypes.CDLL(str(out))
     _declare(lib)
     return lib
