@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from activescrew.detection.data.dataset import load_dataset, read_rgb, samples_to_coco
     from activescrew.detection.detector import Detector
-    from activescrew.detection.evaluate import coco_map
+    from activescrew.detection.evaluate import coco_map, coco_predictions
     from activescrew.detection.export import export_onnx
     from activescrew.detection.quantize import (
         QuantizeConfig,
@@ -71,9 +71,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             for i, rgb in enumerate(images, start=1):
                 r = det.detect(rgb)
-                for b, sc, lab in zip(r.boxes_xyxy.tolist(), r.scores.tolist(), r.labels.tolist(), strict=True):
-                    preds.append({"image_id": i, "category_id": int(lab) + 1,
-                                  "bbox": [b[0], b[1], b[2] - b[0], b[3] - b[1]], "score": float(sc)})
+                preds.extend(coco_predictions(i, r.boxes_xyxy, r.scores, r.labels))
             ms = (time.perf_counter() - t0) / len(images) * 1e3
             m = coco_map(gt, preds, score_threshold=0.5)
             row: dict[str, Any] = {"variant": name, "mAP50": m["mAP50"], "mAP75": m["mAP75"], "mAP": m["mAP"],

@@ -134,7 +134,7 @@ def _input_side(text: str) -> int:
 def run_eval(args: argparse.Namespace) -> int:
     from activescrew.detection.data.dataset import load_dataset, read_rgb, samples_to_coco
     from activescrew.detection.detector import Detector
-    from activescrew.detection.evaluate import coco_map, format_table
+    from activescrew.detection.evaluate import coco_map, coco_predictions, format_table
 
     size = {} if args.input_size is None else {"input_size": (args.input_size, args.input_size)}
     det = Detector.from_checkpoint(args.weights, conf_threshold=args.conf, nms_iou=args.nms, flip_tta=args.flip_tta,
@@ -145,9 +145,7 @@ def run_eval(args: argparse.Namespace) -> int:
     preds: list[dict[str, Any]] = []
     for i, s in enumerate(samples, start=1):
         r = det.detect(read_rgb(s.image_path))
-        for b, sc, lab in zip(r.boxes_xyxy.tolist(), r.scores.tolist(), r.labels.tolist(), strict=True):
-            preds.append({"image_id": i, "category_id": int(lab) + 1,
-                          "bbox": [b[0], b[1], b[2] - b[0], b[3] - b[1]], "score": float(sc)})
+        preds.extend(coco_predictions(i, r.boxes_xyxy, r.scores, r.labels))
     metrics = coco_map(samples_to_coco(samples, data.class_names), preds, score_threshold=args.operating_conf)
     print(f"{len(samples)} images ({args.split} split of {args.data})")
     print(format_table(metrics))
@@ -256,8 +254,8 @@ def run_export(args: argparse.Namespace) -> int:
             return 0
         agree = compare_detections(fp32, path, held_out)
     print(f"int8 against float32 on {agree.images} held-out images: {agree.found_again:.0%} of the "
-          f"{agree.float_detections} float32 detections (score >= 0.25) found again at IoU >= {agree.match_iou}, "
-          f"{agree.extra:.0%} of the int8 detections extra")
+          f"{agree.float_detections} float32 detections (score >= {agree.score_threshold}) found again at IoU >= "
+          f"{agree.match_iou}, {agree.extra:.0%} of the int8 detections extra")
     if agree.found_again < args.min_agreement:
         print(f"warning: below {args.min_agreement:.0%}; this model loses accuracy in int8. Keep more of it in "
               "float32 (--float-modules, e.g. add 'head'), or use the float32 export", file=sys.stderr)

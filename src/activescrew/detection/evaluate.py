@@ -111,6 +111,14 @@ def coco_map(
     return result
 
 
+def coco_predictions(image_id: int, boxes_xyxy: Any, scores: Any, labels: Any) -> list[dict[str, Any]]:
+    """One image's detections as COCO result entries (bbox x, y, w, h in px; category_id = label + 1)."""
+    return [{"image_id": image_id, "category_id": int(lab) + 1, "bbox": [b[0], b[1], b[2] - b[0], b[3] - b[1]],
+             "score": float(sc)}
+            for b, sc, lab in zip(np.asarray(boxes_xyxy).tolist(), np.asarray(scores).tolist(),
+                                  np.asarray(labels).tolist(), strict=True)]
+
+
 def format_table(metrics: dict[str, Any]) -> str:
     """Markdown table in percent, like the paper's Table 5 (overall row then one row per class)."""
     lines = ["| class | mAP50 (%) | mAP75 (%) | mAP50:95 (%) |", "|---|---:|---:|---:|"]

@@ -12,6 +12,7 @@ full resolution and lost the most accuracy in int8.
 from __future__ import annotations
 
 import ast
+import itertools
 import json
 import os
 import tempfile
@@ -51,13 +52,13 @@ def decode_tail_nodes(graph: Any) -> list[str]:
     return [n.name for n in graph.node if not reaches_conv[id(n)]]
 
 
-def _in_modules(node: Any, prefixes: tuple[str, ...]) -> bool:
-    """True when the exporter recorded ``node`` as part of a module whose path starts with a prefix."""
+def _matched_modules(node: Any, prefixes: tuple[str, ...]) -> set[str]:
+    """The prefixes naming a module the exporter recorded ``node`` as part of (module paths, dotted)."""
     for entry in node.metadata_props:
         if entry.key == "pkg.torch.onnx.name_scopes":
             scopes = ast.literal_eval(entry.value)  # a list of strings, written by the exporter
-            return any(s == p or s.startswith(p + ".") for s in scopes for p in prefixes)
-    return False
+            return {p for p in prefixes if any(s == p or s.startswith(p + ".") for s in scopes)}
+    return set()
 
 
 class _LetterboxReader:
@@ -104,7 +105,9 @@ def quantize_onnx(
     from activescrew.detection.export import ONNX_META_KEY, read_onnx_meta, save_onnx_atomically
 
     cfg = config or QuantizeConfig()
-    if cfg.calibration_method not in ("minmax", "percentile", "entropy"):
+    methods = {"minmax": q.CalibrationMethod.MinMax, "percentile": q.CalibrationMethod.Percentile,
+               "entropy": q.CalibrationMethod.Entropy}
+    if cfg.calibration_method not in methods:
         raise ValueError(f"calibration_method must be minmax, percentile or entropy, got {cfg.calibration_method!r}")
     if cfg.max_calibration_images < 1:
         raise ValueError(f"max_calibration_images must be >= 1, got {cfg.max_calibration_images}")
@@ -120,7 +123,11 @@ def quantize_onnx(
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     images = iter(calibration_images)
-    limited = (img for _, img in zip(range(cfg.max_calibration_images), images, strict=False))
+    first = next(images, None)
+    if first is None:
+        raise ValueError(f"quantising {src}: no calibration images were given")
+    limited = (img for _, img in zip(range(cfg.max_calibration_images), itertools.chain([first], images),
+                                     strict=False))
     with tempfile.TemporaryDirectory(prefix="activescrew-quant-") as tmp_dir:
         prepared = Path(tmp_dir) / "prepared.onnx"
         # Symbolic shape inference cannot follow the exporter's dynamic batch through every op; ONNX's own
@@ -129,28 +136,24 @@ def quantize_onnx(
         # scopes ``float_modules`` is matched against.
         quant_pre_process(str(src), str(prepared), skip_symbolic_shape=True, skip_optimization=True)
         model = onnx.load(str(prepared))
-        tail = decode_tail_nodes(model.graph)
-        exclude = tail + [n.name for n in model.graph.node if _in_modules(n, cfg.float_modules)]
+        exclude = decode_tail_nodes(model.graph)
+        used: set[str] = set()
+        for node in model.graph.node:
+            matched = _matched_modules(node, cfg.float_modules)
+            if matched:
+                exclude.append(node.name)
+                used |= matched
         for prefix in cfg.float_modules:
-            if not any(_in_modules(n, (prefix,)) for n in model.graph.node):
+            if prefix not in used:
                 raise ValueError(f"float_modules: {prefix!r} names no module of {src} (e.g. 'head', "
                                  "'backbone.backbone.dark3', 'backbone.C3_p4')")
         reader = _LetterboxReader(limited, model.graph.input[0].name, input_size, meta.get("channel_order", "rgb"))
-        method = {"minmax": q.CalibrationMethod.MinMax, "percentile": q.CalibrationMethod.Percentile,
-                  "entropy": q.CalibrationMethod.Entropy}[cfg.calibration_method]
         staged = Path(tmp_dir) / "int8.onnx"
-        try:
-            q.quantize_static(
-                str(prepared), str(staged), reader, quant_format=q.QuantFormat.QDQ, per_channel=cfg.per_channel,
-                activation_type=q.QuantType.QUInt8, weight_type=q.QuantType.QInt8, nodes_to_exclude=exclude,
-                calibrate_method=method,
-            )
-        except (StopIteration, ValueError, IndexError) as err:
-            if reader.count == 0:
-                raise ValueError(f"quantising {src}: no calibration images were given") from err
-            raise
-        if reader.count == 0:
-            raise ValueError(f"quantising {src}: no calibration images were given")
+        q.quantize_static(
+            str(prepared), str(staged), reader, quant_format=q.QuantFormat.QDQ, per_channel=cfg.per_channel,
+            activation_type=q.QuantType.QUInt8, weight_type=q.QuantType.QInt8, nodes_to_exclude=exclude,
+            calibrate_method=methods[cfg.calibration_method],
+        )
         proto = onnx.load(str(staged))
         info = dict(meta)
         info["quantization"] = asdict(cfg) | {"calibration_images": reader.count, "format": "QDQ uint8/int8",
@@ -187,6 +190,7 @@ class Agreement:
     found_again: float  # share of them the int8 model also returns (same class, IoU >= the match IoU)
     extra: float  # share of the int8 detections with no float32 counterpart
     match_iou: float  # the IoU a pair needs
+    score_threshold: float  # detections scoring below this were not compared
 
 
 def compare_detections(
@@ -223,4 +227,5 @@ def compare_detections(
     if n_images == 0:
         raise ValueError("compare_detections: no images given")
     return Agreement(images=n_images, float_detections=n_float, found_again=matched / max(n_float, 1),
-                     extra=(n_int8 - matched) / max(n_int8, 1), match_iou=match_iou)
+                     extra=(n_int8 - matched) / max(n_int8, 1), match_iou=match_iou,
+                     score_threshold=score_threshold)
