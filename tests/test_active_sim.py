@@ -41,14 +41,15 @@ def test_a_run_that_stops_at_its_first_move_still_has_its_start_view_scored():
 
 @pytest.mark.parametrize(
     ("seed", "rolls", "outcome"),
-    [(11049, (180.0,), "converged"), (11049, (), "partially_aligned"), (11029, (180.0,), "partially_aligned")],
+    [(11049, (180.0,), "converged"), (11029, (180.0,), "partially_aligned")],
 )
 def test_a_wall_facing_the_robot_is_aligned_as_far_as_the_arm_reaches(seed, rolls, outcome):
     from activescrew.active.config import ActiveLoopConfig
 
     # development packs 11049 and 11029 start 28 and 48 deg off the wall nearest the robot's base:
     # with the start roll no pose along the wall's normal at the standoff is reachable (the base's
-    # blind cylinder); on 11049 the camera rolled over reaches it
+    # blind cylinder); on 11049 the camera rolled over reaches it (without the roll, the partial turns
+    # there pass a wrist singularity, which a moveL cannot follow: unreachable, as with ``strict``)
     strict = ActiveLoopConfig(partial_alignment_fractions=(), refused_pose_rolls_deg=())
     with SimCell(seed) as cell:
         refused = run_episode(cell, SimTruthDetector(cell), seed, strict)
@@ -65,7 +66,8 @@ def test_a_wall_facing_the_robot_is_aligned_as_far_as_the_arm_reaches(seed, roll
 def test_a_first_move_that_collides_midway_goes_back_and_aligns_with_another_screw():
     from activescrew.active.config import ActiveLoopConfig
 
-    # development pack 11155: the move over b_min brings the shoulder link into the table partway
+    # development pack 11155: partway along the move over b_min the wrist centre passes over the base
+    # axis (joint 1 would turn 136 deg at once), which a moveL cannot follow
     outcomes = {}
     for retrace in (True, False):
         config = ActiveLoopConfig(
@@ -76,7 +78,7 @@ def test_a_first_move_that_collides_midway_goes_back_and_aligns_with_another_scr
         outcomes[retrace] = episode.result.outcome
         if retrace:
             assert episode.truth["final_angle_error_deg"] < 1.0
-    assert outcomes == {True: "converged", False: "collision"}
+    assert outcomes == {True: "converged", False: "unreachable"}
 
 
 def test_run_cli_writes_json_and_report(tmp_path):

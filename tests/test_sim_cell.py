@@ -192,6 +192,42 @@ def test_long_move_is_capped_by_the_envelope(cell: SimCell) -> None:
     np.testing.assert_allclose(cell.T_base_camera, target @ cell.arm.T_tcp_camera, atol=1e-9)
 
 
+def _tool_rotated(T: np.ndarray, axis: list[float], deg: float) -> np.ndarray:
+    from activescrew.geometry.transforms import rotation_from_rotvec
+
+    out = T.copy()
+    out[:3, :3] = T[:3, :3] @ rotation_from_rotvec(np.radians(deg) * np.asarray(axis, dtype=float))
+    return out
+
+
+def test_a_step_through_a_wrist_singularity_is_refused_and_others_stay_on_their_branch(cell: SimCell) -> None:
+    from activescrew.sim import ur10e
+
+    # q5 = 0: joints 4 and 6 are aligned. Tilting the tool about its x axis from there needs joint 4
+    # to turn about 100 deg at once, which a moveL cannot; the closest IK solution at the end of the
+    # step is such a jump, and the arm used to take it as a joint move whose tool left the line
+    singular = np.array([0.0, -1.6, 1.6, -1.6, 0.0, 0.0])
+    cell.arm.set_joints(singular)
+    start = cell.arm.tcp_pose()
+    tilted = _tool_rotated(start, [1.0, 0.0, 0.0], 5.0)
+    assert np.max(np.abs(ur10e.ik_closest(tilted, singular) - singular)) > 1.5
+    with pytest.raises(UnreachablePose, match="singularity"):
+        cell.arm.move_to(tilted)
+    np.testing.assert_array_equal(cell.arm.joint_positions(), singular)  # nothing moved
+    # about the tool's y axis the same wrist follows smoothly, and ends where the closest solution is
+    turned = _tool_rotated(start, [0.0, 1.0, 0.0], 5.0)
+    step = cell.arm.move_to(turned)
+    assert not step.clamped
+    np.testing.assert_allclose(cell.arm.joint_positions(), ur10e.ik_closest(turned, singular), atol=1e-9)
+    np.testing.assert_allclose(cell.arm.tcp_pose(), turned, atol=1e-9)
+    # away from the singularity (q5 = -90 deg) the tilt that was refused above is an ordinary step
+    regular = np.array([0.0, -1.6, 1.6, -1.6, -np.pi / 2, 0.0])
+    cell.arm.set_joints(regular)
+    tilted = _tool_rotated(cell.arm.tcp_pose(), [1.0, 0.0, 0.0], 5.0)
+    cell.arm.move_to(tilted)
+    assert np.max(np.abs(cell.arm.joint_positions() - regular)) < 0.15
+
+
 def test_move_outside_workspace_is_unsafe(cell: SimCell) -> None:
     target = cell.arm.tcp_pose()
     target[0, 3] = 1.2

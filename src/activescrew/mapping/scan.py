@@ -76,6 +76,9 @@ class MapConfig:
     # ...and one whose raised part is higher looks at something above the screw (a cable), m
     max_head_height_m: float = FASTENER_HEAD_HEIGHT_RANGE_M[1]
     retreat_m: float = 0.2  # a refused move first rises this far (at most to the start height), m
+    # when even the move to the start pose is refused, step back this many of the steps taken since the
+    # arm left it, then try again (until the arm is back where it left the start pose), steps
+    retrace_chunk_steps: int = 10
     depth_stride: int = 4  # keep every n-th depth pixel of each view for negative evidence
     turn_cost_m_per_rad: float = 0.2  # unscrewing order: cost of an approach-direction change, m/rad
 
@@ -85,9 +88,13 @@ class MapConfig:
                 f"MapConfig: need 0 <= min_head_height_m < max_head_height_m, got "
                 f"{self.min_head_height_m} and {self.max_head_height_m}"
             )
-        if self.cluster_radius_m < 0 or self.max_alignments < 0 or self.look_past_views < 0 or self.depth_stride < 1:
+        if (
+            self.cluster_radius_m < 0 or self.max_alignments < 0 or self.look_past_views < 0
+            or self.depth_stride < 1 or self.retrace_chunk_steps < 1
+        ):
             raise ValueError(
-                "MapConfig: cluster_radius_m, max_alignments, look_past_views must be >= 0 and depth_stride >= 1"
+                "MapConfig: cluster_radius_m, max_alignments, look_past_views must be >= 0 and depth_stride, "
+                "retrace_chunk_steps >= 1"
             )
 
 
@@ -119,11 +126,16 @@ def _roll(angle_deg: float) -> FloatArray:
 class _MotionMeter(Arm):
     """Wraps an arm: sums the reported motion time and the UR10e full-speed time of every move per phase."""
 
-    def __init__(self, arm: Arm) -> None:
+    def __init__(self, arm: Arm, max_trail: int = 20000) -> None:
         self.inner = arm
         self.phase = "scan"
         self.motion_s = dict.fromkeys(PHASES, 0.0)
         self.full_speed_s = dict.fromkeys(PHASES, 0.0)
+        # TCP pose before each step taken since the arm last stood at the start pose: every step was
+        # checked on the way, so stepping back through them is a way out when all new moves are refused
+        self.trail: list[NDArray[np.float64]] = []
+        self.recording = True
+        self.max_trail = max_trail
 
     def connect(self) -> None:
         self.inner.connect()
@@ -139,7 +151,12 @@ class _MotionMeter(Arm):
 
     def move_to(self, T_base_tcp: NDArray[np.float64]) -> MoveResult:
         q0 = self.inner.joint_positions()
+        T0 = self.inner.tcp_pose()
         result = self.inner.move_to(T_base_tcp)
+        if self.recording:
+            self.trail.append(np.array(T0, dtype=float))
+            if len(self.trail) > self.max_trail:
+                del self.trail[0]
         self.motion_s[self.phase] += result.duration_s
         self.full_speed_s[self.phase] += ur10e.joint_move_duration(q0, self.inner.joint_positions())
         return result
@@ -267,7 +284,7 @@ class PackMapper:
             T_target = invert(self.T_ref_base) @ vp.T_ref_camera
             if vp.kind == "tilted" or index > 0 and self.plan.viewpoints[index - 1].kind == "tilted":
                 # low side views: leave and reach them from the start pose, where the plan checked them
-                self._move_direct(self.T_home)
+                self._go_home()
             error = self._move_camera(T_target)
             for roll in (90.0, -90.0, 180.0):
                 if not error:
@@ -382,6 +399,7 @@ class PackMapper:
             return False
         self._base_index = index
         self.T_ref_base = np.asarray(self.plan.base_positions[index], dtype=float)
+        self.meter.trail.clear()  # steps taken at the last base position lead nowhere from this one
         return True
 
     def _move_direct(self, T_base_camera: FloatArray) -> str | None:
@@ -412,11 +430,42 @@ class PackMapper:
         up[2, 3] = min(up[2, 3] + self.config.retreat_m, self.T_home[2, 3])
         if up[2, 3] > self.meter.camera_pose()[2, 3]:
             self._move_direct(up)  # straight up first, away from the pack; the next move says if it failed
-        home = self._move_direct(self.T_home)
+        home = self._go_home()
         if home is not None:
             return f"{error}; back to the start pose: {home}"
         detour = self._move_direct(T_base_camera)
         return None if detour is None else f"{error}; from the start pose: {detour}"
+
+    def _go_home(self) -> str | None:
+        """To the start pose; when that move is refused, step back along the steps taken since the arm
+        left it, ``retrace_chunk_steps`` at a time, trying again after each chunk. The reason when it
+        cannot."""
+        trail = self.meter.trail
+        before = len(trail)
+        error = self._move_direct(self.T_home)
+        while error is not None and before > 0:
+            # undo what the refused attempt moved, then go further back
+            if not self._retrace_to(before) or not self._retrace_to(max(before - self.config.retrace_chunk_steps, 0)):
+                break
+            before = len(trail)
+            error = self._move_direct(self.T_home)
+        if error is None:
+            trail.clear()
+        return error
+
+    def _retrace_to(self, length: int) -> bool:
+        """Step back along the trail until ``length`` steps remain; False when a step back is refused."""
+        trail = self.meter.trail
+        T_tcp_camera = self.meter.T_tcp_camera
+        self.meter.recording = False
+        try:
+            while len(trail) > length:
+                if self._move_direct(trail[-1] @ T_tcp_camera) is not None:
+                    return False
+                trail.pop()
+        finally:
+            self.meter.recording = True
+        return True
 
     def _read(self) -> RGBDFrame | None:
         for _ in range(self.config.loop.frame_retries + 1):

@@ -156,11 +156,7 @@ class SimArm(Arm):
         command = limits.limit_step(self.tcp_pose(), target)
         if self._path_checked_for is None or not np.array_equal(target, self._path_checked_for):
             self._check_path_reachable(target)  # once per move, not at each of its steps
-        q_new = ur10e.ik_closest(command, self._q)
-        if q_new is None:
-            p = np.round(command[:3, 3], 4).tolist()
-            raise UnreachablePose(f"UR10e cannot reach TCP position {p} m with this orientation "
-                                  f"(reach {ur10e.REACH_M} m, joints within +-360 deg)")
+        q_new = self._follow_segment(command)
         if self._cell.config.check_collisions:
             self._cell.check_joint_path(self._q, q_new)
         speed = np.minimum(ur10e.MAX_JOINT_SPEED_RAD_S, limits.max_joint_speed_rad_s)
@@ -170,6 +166,30 @@ class SimArm(Arm):
         reached = ur10e.forward(q_new)
         clamped = not np.allclose(command, target, atol=1e-9)
         return MoveResult(T_base_tcp=reached, duration_s=duration, clamped=clamped)
+
+    def _follow_segment(self, command: FloatArray) -> FloatArray:
+        """The joints at ``command`` on the arm's present IK branch, tracked along the straight TCP
+        segment in sub-steps of at most 5 mm and 1 deg, as moveL moves. The closest IK solution at the
+        end alone could be on another branch (a wrist flip), reached by a joint move whose TCP leaves
+        the line. Raises UnreachablePose where the segment leaves the reach or passes a singularity."""
+        fine = replace(self._cell.config.limits, max_step_translation_m=0.005, max_step_rotation_rad=math.radians(1.0))
+        q = self._q
+        for waypoint in plan_steps(self.tcp_pose(), command, fine):
+            q_next = ur10e.ik_closest(waypoint, q)
+            if q_next is None:
+                p = np.round(waypoint[:3, 3], 4).tolist()
+                raise UnreachablePose(f"UR10e cannot reach TCP position {p} m with this orientation "
+                                      f"(reach {ur10e.REACH_M} m, joints within +-360 deg)")
+            jumps = np.abs(q_next - q)
+            joint = int(np.argmax(jumps))
+            if jumps[joint] > self._cell.config.max_joint_jump_rad:
+                p = np.round(waypoint[:3, 3], 4).tolist()
+                raise UnreachablePose(
+                    f"the straight TCP path passes a singularity at {p} m: joint {joint + 1} would turn "
+                    f"{math.degrees(jumps[joint]):.0f} deg within 5 mm / 1 deg of tool motion (a moveL cannot)"
+                )
+            q = q_next
+        return q
 
     def _check_path_reachable(self, target: FloatArray) -> None:
         """As the UR adapter does, refuse a move that cannot end before taking its first step: every

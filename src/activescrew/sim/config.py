@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -95,6 +96,9 @@ class SimConfig:
     pack_centre_m: tuple[float, float] = (0.62, 0.0)  # x, y of the pack centre on the table, m
     check_collisions: bool = True  # refuse arm motions whose path hits the pack or table
     collision_margin_m: float = 0.005  # clearance required between arm/camera and the scene, m
+    # a step follows its straight TCP segment in sub-steps of at most 5 mm and 1 deg, as moveL does; a
+    # joint turning more than this in one sub-step is a singularity moveL cannot pass: refused, rad
+    max_joint_jump_rad: float = 0.35
     visible_fraction_threshold: float = 0.3  # below this a screw is marked crowd/difficult in datasets
     extra_planes: tuple[TexturedPlane, ...] = ()  # textured rectangles added to the scene (boards)
     with_pack: bool = True  # False leaves only the table (e.g. a calibration scene)
@@ -107,6 +111,8 @@ class SimConfig:
         T = np.asarray(self.T_flange_camera, dtype=float)
         if T.shape != (4, 4):
             raise ValueError(f"SimConfig.T_flange_camera must be 4x4, got {T.shape}")
+        if not 0.0 < self.max_joint_jump_rad <= math.pi:
+            raise ValueError(f"SimConfig.max_joint_jump_rad must be in (0, pi] rad, got {self.max_joint_jump_rad}")
         if not 0.0 <= self.visible_fraction_threshold <= 1.0:
             raise ValueError(
                 f"SimConfig.visible_fraction_threshold must be in [0, 1], got {self.visible_fraction_threshold}"

@@ -1,0 +1,69 @@
+"""The mapper's way back to its start pose when the direct move is refused (no simulator needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from activescrew.hardware.interfaces import CollisionError, MoveResult
+from activescrew.hardware.safety import SafetyLimits
+from activescrew.mapping.plan import ScanPlan
+from activescrew.mapping.scan import MapConfig, PackMapper
+
+from .active_fakes import FakeArm
+
+POST_XY = np.array([0.05, 0.05])  # a vertical post the arm must keep 3 cm away from, base frame, m
+
+
+def _segment_distance_xy(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
+    d = b - a
+    t = 0.0 if not d.any() else float(np.clip((p - a) @ d / (d @ d), 0.0, 1.0))
+    return float(np.linalg.norm(a + t * d - p))
+
+
+class PostArm(FakeArm):
+    """Refuses any step whose straight path passes within 3 cm of the post, without moving."""
+
+    def move_to(self, T_base_tcp: np.ndarray) -> MoveResult:
+        command = self.limits.limit_step(self._T, T_base_tcp)
+        if _segment_distance_xy(self._T[:2, 3], command[:2, 3], POST_XY) < 0.03:
+            raise CollisionError("the step would hit the post")
+        return super().move_to(T_base_tcp)
+
+
+def _at(x: float, y: float, z: float = 0.5) -> np.ndarray:
+    T = np.diag([1.0, -1.0, -1.0, 1.0])  # looking down
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+def _mapper(config: MapConfig | None = None) -> tuple[PackMapper, PostArm]:
+    arm = PostArm(_at(0.0, 0.0), SafetyLimits())
+    plan = ScanPlan(viewpoints=[], base_positions=[np.eye(4)], tiles=[])
+    mapper = PackMapper(None, None, arm, plan, config, reachable=lambda T: True)  # type: ignore[arg-type]
+    return mapper, arm
+
+
+def test_refused_way_home_steps_back_along_the_path_taken() -> None:
+    mapper, arm = _mapper()
+    # out along x, then along y: both legs pass the post at 5 cm; the straight way back passes over it
+    assert mapper._move_direct(_at(0.1, 0.0)) is None
+    assert mapper._move_direct(_at(0.1, 0.1)) is None
+    assert mapper._move_direct(_at(0.0, 0.0)) is not None
+    np.testing.assert_allclose(arm.tcp_pose(), _at(0.1, 0.1), atol=1e-9)  # refused where it stood
+    assert mapper._go_home() is None
+    np.testing.assert_allclose(arm.tcp_pose(), _at(0.0, 0.0), atol=1e-9)
+    # it went back through (0.1, 0): every command stayed 3 cm clear of the post
+    legs = zip(arm.commands, arm.commands[1:], strict=False)
+    assert all(_segment_distance_xy(a[:2, 3], b[:2, 3], POST_XY) >= 0.03 for a, b in legs)
+    assert any(np.allclose(c[:3, 3], [0.1, 0.0, 0.5]) for c in arm.commands[4:])
+    assert mapper.meter.trail == []  # home again: nothing left to retrace
+
+
+def test_without_a_recorded_path_the_refusal_is_reported() -> None:
+    mapper, arm = _mapper()
+    assert mapper._move_direct(_at(0.1, 0.0)) is None
+    assert mapper._move_direct(_at(0.1, 0.1)) is None
+    mapper.meter.trail.clear()  # as after a base change: the steps taken no longer lead home
+    error = mapper._go_home()
+    assert error is not None and "post" in error
+    np.testing.assert_allclose(arm.tcp_pose(), _at(0.1, 0.1), atol=1e-9)
