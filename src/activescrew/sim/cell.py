@@ -118,11 +118,19 @@ def _truth_from_spec(spec: ScrewSpec, box: tuple[float, float, float, float] | N
     )
 
 
+# a step is followed along its straight TCP segment in sub-steps at most this long, as moveL moves (m, rad)
+MOVEL_SUBSTEP_M = 0.005
+MOVEL_SUBSTEP_RAD = math.radians(1.0)
+
+
 class SimArm(Arm):
     """The simulated UR10e. TCP = flange. Every move passes ``SafetyLimits.limit_step`` first."""
 
     def __init__(self, cell: SimCell, q0: FloatArray) -> None:
         self._cell = cell
+        self._substep_limits = replace(
+            cell.config.limits, max_step_translation_m=MOVEL_SUBSTEP_M, max_step_rotation_rad=MOVEL_SUBSTEP_RAD
+        )
         self._q = np.array(q0, dtype=float)
         self._path_checked_for: FloatArray | None = None  # target whose whole path has IK solutions
         self._connected = True
@@ -169,12 +177,12 @@ class SimArm(Arm):
 
     def _follow_segment(self, command: FloatArray) -> FloatArray:
         """The joints at ``command`` on the arm's present IK branch, tracked along the straight TCP
-        segment in sub-steps of at most 5 mm and 1 deg, as moveL moves. The closest IK solution at the
-        end alone could be on another branch (a wrist flip), reached by a joint move whose TCP leaves
-        the line. Raises UnreachablePose where the segment leaves the reach or passes a singularity."""
-        fine = replace(self._cell.config.limits, max_step_translation_m=0.005, max_step_rotation_rad=math.radians(1.0))
+        segment in sub-steps of at most ``MOVEL_SUBSTEP_M`` and ``MOVEL_SUBSTEP_RAD``, as moveL moves.
+        The closest IK solution at the end alone could be on another branch (a wrist flip), reached by a
+        joint move whose TCP leaves the line. Raises UnreachablePose where the segment leaves the reach
+        or passes a singularity."""
         q = self._q
-        for waypoint in plan_steps(self.tcp_pose(), command, fine):
+        for waypoint in plan_steps(self.tcp_pose(), command, self._substep_limits):
             q_next = ur10e.ik_closest(waypoint, q)
             if q_next is None:
                 p = np.round(waypoint[:3, 3], 4).tolist()
@@ -186,7 +194,8 @@ class SimArm(Arm):
                 p = np.round(waypoint[:3, 3], 4).tolist()
                 raise UnreachablePose(
                     f"the straight TCP path passes a singularity at {p} m: joint {joint + 1} would turn "
-                    f"{math.degrees(jumps[joint]):.0f} deg within 5 mm / 1 deg of tool motion (a moveL cannot)"
+                    f"{math.degrees(jumps[joint]):.0f} deg within {MOVEL_SUBSTEP_M * 1000:.0f} mm / "
+                    f"{math.degrees(MOVEL_SUBSTEP_RAD):.0f} deg of tool motion (a moveL cannot)"
                 )
             q = q_next
         return q
