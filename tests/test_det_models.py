@@ -299,3 +299,57 @@ def test_spp_repeated_pools_equal_the_separate_pools(dtype: torch.dtype) -> None
         hidden = spp.conv1(x16)
         ref = spp.conv2(torch.cat([hidden, *(pool(hidden) for pool in spp.m)], dim=1))
         assert torch.equal(spp(x16), ref)
+
+
+def _separate_branches_forward(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """CSPLayer's forward with its two 1x1 branches run one after the other, as the official model does."""
+    return layer.conv3(torch.cat((layer.m(layer.conv1(x)), layer.conv2(x)), dim=1))  # type: ignore[operator]
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_csp_layer_stacked_branches_equal_the_separate_branches_in_training(bf16: bool) -> None:
+    import copy
+
+    from activescrew.detection.models.network_blocks import CSPLayer, _can_stack
+
+    g = torch.Generator().manual_seed(0)
+    stacked = CSPLayer(16, 24, n=1).train()
+    for bn in (m for m in stacked.modules() if isinstance(m, nn.BatchNorm2d)):
+        with torch.no_grad():  # give every channel its own statistics and affine values
+            bn.weight.uniform_(0.5, 1.5, generator=g)
+            bn.bias.uniform_(-0.5, 0.5, generator=g)
+            bn.running_mean.uniform_(-1, 1, generator=g)  # type: ignore[union-attr]
+            bn.running_var.uniform_(0.5, 2, generator=g)  # type: ignore[union-attr]
+    separate = copy.deepcopy(stacked)
+    assert _can_stack(stacked.conv1, stacked.conv2)
+    x = torch.randn(4, 16, 12, 10, generator=g)
+    grad_out = torch.randn(4, 24, 12, 10, generator=g)
+    if bf16:
+        x = x.to(memory_format=torch.channels_last)
+        stacked, separate = (m.to(memory_format=torch.channels_last) for m in (stacked, separate))
+    outs, grads_x = [], []
+    def separate_forward(t: torch.Tensor) -> torch.Tensor:
+        return _separate_branches_forward(separate, t)
+
+    for fn in (stacked.forward, separate_forward):
+        xin = x.clone().requires_grad_(True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            y = fn(xin)
+        y.float().backward(grad_out)
+        outs.append(y.detach().float())
+        grads_x.append(xin.grad)
+    tol = {"rtol": 2e-2, "atol": 2e-2} if bf16 else {"rtol": 1e-5, "atol": 1e-5}
+    torch.testing.assert_close(outs[0], outs[1], **tol)
+    torch.testing.assert_close(grads_x[0], grads_x[1], **tol)
+    for (name, p1), (_, p2) in zip(stacked.named_parameters(), separate.named_parameters(), strict=True):
+        assert p1.grad is not None and p2.grad is not None, name
+        scale = float(p2.grad.abs().max()) + 1e-6
+        torch.testing.assert_close(p1.grad / scale, p2.grad / scale, **tol, msg=name)
+    for (name, b1), (_, b2) in zip(stacked.named_buffers(), separate.named_buffers(), strict=True):
+        if b1.dtype == torch.long:
+            assert torch.equal(b1, b2), name  # num_batches_tracked: one step each
+        else:
+            torch.testing.assert_close(b1, b2, rtol=1e-4 if bf16 else 1e-6, atol=1e-5 if bf16 else 1e-7, msg=name)
+    # eval mode (inference, export, parity with the official model) runs the branches separately
+    stacked.eval()
+    assert not _can_stack(stacked.conv1, stacked.conv2)

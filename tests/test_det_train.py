@@ -85,7 +85,8 @@ def test_weight_decay_not_on_bn_or_bias() -> None:
 
 def test_runtime_detection(monkeypatch: pytest.MonkeyPatch) -> None:
     rt = resolve_runtime(TrainConfig(device="cpu", precision="fp32"))
-    assert rt.device.type == "cpu" and rt.amp_dtype is None and rt.world_size == 1 and not rt.channels_last
+    assert rt.device.type == "cpu" and rt.amp_dtype is None and rt.world_size == 1 and rt.channels_last
+    assert not resolve_runtime(TrainConfig(device="cpu", precision="fp32", channels_last=False)).channels_last
     rt = resolve_runtime(TrainConfig(device="cpu", precision="bf16"))
     assert rt.amp_dtype is torch.bfloat16 and rt.channels_last
     monkeypatch.setenv("WORLD_SIZE", "4")
@@ -168,9 +169,11 @@ def test_resume_after_interruption_reproduces_the_run(tmp_path: Path) -> None:
 def test_tiny_run_overfits(tmp_path: Path) -> None:
     data = make_squares(tmp_path / "data", n=4, size=128)
     # One batch of 4 images per epoch; a short run moves the weights faster than BN's running statistics
-    # follow (momentum 0.03), so the evaluated model gets PreciseBN statistics.
-    cfg = small_cfg(data, tmp_path / "run", epochs=90, batch_size=4, img_size=128, lr_per_image=0.005,
-                    warmup_epochs=3, no_aug_epochs=30, multiscale_range=0, ema=False, eval_interval=90,
+    # follow (momentum 0.03), so the evaluated model gets PreciseBN statistics. 150 steps, not 90: after 90
+    # fp32 steps, 2 of 8 runs (4 data seeds, with and without a rounding-level change) stopped at mAP50 0.76;
+    # after 150, all 20 such runs reached 0.975-1.0.
+    cfg = small_cfg(data, tmp_path / "run", epochs=150, batch_size=4, img_size=128, lr_per_image=0.005,
+                    warmup_epochs=3, no_aug_epochs=50, multiscale_range=0, ema=False, eval_interval=150,
                     val_data=str(data), precision="auto", precise_bn_batches=2,
                     augment=AugmentConfig(mosaic_prob=0.0, hsv_prob=0.0, flip_prob=0.0))
     metrics = train(cfg, progress=False)

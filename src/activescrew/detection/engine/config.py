@@ -65,7 +65,7 @@ class TrainConfig:
     operating_conf: float = 0.5  # score threshold at which precision/recall are reported
     device: str = "auto"  # "cpu", "cuda", "cuda:N" or "auto" (CUDA if available)
     precision: str = "auto"  # "fp32", "bf16" (CPU autocast) or "fp16" (CUDA AMP); auto = best available
-    channels_last: bool | None = None  # NHWC memory format; None = on where it is faster (CPU bf16)
+    channels_last: bool | None = None  # NHWC memory format; None = on the CPU (faster there), off on CUDA
     workers: int = 0  # DataLoader worker processes (0 = load in the training process)
     channel_order: str = "rgb"  # input channel order the checkpoint expects ("bgr" for official weights)
     threads: int | None = None  # torch CPU threads; None = torch's default

@@ -1,6 +1,6 @@
 """YOLOX trainer: SGD + warm-up/cosine, EMA, multi-scale, no-aug epochs, exact resume, COCO mAP per epoch.
 
-Runs on the CPU (bf16 autocast + channels_last where the CPU has bf16 units), on CUDA (fp16 AMP) and on
+Runs on the CPU (channels_last; bf16 autocast where the CPU has bf16 units), on CUDA (fp16 AMP) and on
 several GPUs under ``torchrun`` (DDP; rank 0 writes). The run folder holds ``config.json``,
 ``metrics.csv``, ``last``/``best`` checkpoints (``save_checkpoint`` pairs, EMA weights), the exact
 training state ``state/epoch_NNNN.{safetensors,json}`` (no pickle), ``loss_curve.png``, ``pr_curve.png``
@@ -87,7 +87,9 @@ def resolve_runtime(cfg: TrainConfig) -> Runtime:
         amp = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[cfg.precision]
     if amp is torch.float16 and device.type != "cuda":
         raise ValueError("fp16 AMP needs CUDA; use bf16 on the CPU")
-    cl = cfg.channels_last if cfg.channels_last is not None else (device.type == "cpu" and amp is torch.bfloat16)
+    # NHWC on the CPU in either precision: oneDNN's convs and pools are faster in it (docs/detector.md,
+    # Runtime: 12-24 % per fp32 step on an AVX2 EPYC, and the bf16 figures on an AMX Xeon).
+    cl = cfg.channels_last if cfg.channels_last is not None else device.type == "cpu"
     return Runtime(device, amp, cl, rank, world, local)
 
 

@@ -14,7 +14,7 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from .cpu_kernels import load_kernels
-from .fused_bn_silu import fused_bn_silu, fused_bn_silu_applies
+from .fused_bn_silu import BatchNormSiLUBF16, fused_bn_silu, fused_bn_silu_applies
 
 Activation = Literal["silu", "relu", "lrelu"]
 
@@ -273,7 +273,59 @@ class CSPLayer(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.conv3(torch.cat((self.m(self.conv1(x)), self.conv2(x)), dim=1))
+        if _can_stack(self.conv1, self.conv2):
+            a, b = _stacked_conv_bn_act(x, self.conv1, self.conv2)
+        else:
+            a, b = self.conv1(x), self.conv2(x)
+        return self.conv3(torch.cat((self.m(a), b), dim=1))
+
+
+def _can_stack(first: ConvBNAct, second: ConvBNAct) -> bool:
+    """Whether two 1x1 blocks on the same input can run as one (training-mode BatchNorms only)."""
+    convs = (first.conv, second.conv)
+    if any(c.kernel_size != (1, 1) or c.stride != (1, 1) or c.groups != 1 or c.bias is not None for c in convs):
+        return False
+    bns = (first.bn, second.bn)
+    if not all(
+        isinstance(bn, nn.BatchNorm2d) and bn.training and bn.affine and bn.track_running_stats
+        and bn.momentum is not None and bn.running_mean is not None for bn in bns
+    ):
+        return False
+    a, b = bns
+    return type(first.act) is type(second.act) and (a.eps, a.momentum) == (b.eps, b.momentum)  # type: ignore[union-attr]
+
+
+def _stacked_conv_bn_act(x: torch.Tensor, first: ConvBNAct, second: ConvBNAct) -> tuple[torch.Tensor, torch.Tensor]:
+    """``first(x), second(x)`` for two training-mode 1x1 blocks, as one conv over their stacked weights,
+    one BatchNorm and one activation over the stacked channels, split at the end.
+
+    BatchNorm works per channel, so this gives the same values and updates each block's running
+    statistics as its own forward would; the input is read once, and autograd gets one input gradient
+    instead of two to add (a CSP layer's two branches, about 2 % of a CPU training step).
+    """
+    bn1, bn2 = first.bn, second.bn
+    assert isinstance(bn1, nn.BatchNorm2d) and isinstance(bn2, nn.BatchNorm2d)
+    assert bn1.running_mean is not None and bn2.running_mean is not None
+    assert bn1.running_var is not None and bn2.running_var is not None and bn1.momentum is not None
+    split = first.conv.out_channels
+    y = F.conv2d(x, torch.cat((first.conv.weight, second.conv.weight)))  # [B, C1 + C2, H, W]
+    weight, bias = torch.cat((bn1.weight, bn2.weight)), torch.cat((bn1.bias, bn2.bias))
+    running_mean = torch.cat((bn1.running_mean, bn2.running_mean))
+    running_var = torch.cat((bn1.running_var, bn2.running_var))
+    if isinstance(first.act, SiLU) and fused_bn_silu_applies(y, bn1):
+        y = BatchNormSiLUBF16.apply(y, weight, bias, running_mean, running_var, float(bn1.momentum), float(bn1.eps))
+    else:
+        y = first.act(F.batch_norm(y, running_mean, running_var, weight, bias, True, bn1.momentum, bn1.eps))
+    with torch.no_grad():
+        for bn, mean, var in zip(
+            (bn1, bn2), running_mean.split(split), running_var.split(split), strict=True
+        ):
+            bn.running_mean.copy_(mean)  # type: ignore[union-attr]
+            bn.running_var.copy_(var)  # type: ignore[union-attr]
+            if bn.num_batches_tracked is not None:
+                bn.num_batches_tracked.add_(1)
+    a, b = y.split(split, dim=1)
+    return a, b
 
 
 class Focus(nn.Module):
