@@ -307,7 +307,9 @@ def _separate_branches_forward(layer: nn.Module, x: torch.Tensor) -> torch.Tenso
 
 
 @pytest.mark.parametrize("bf16", [False, True])
-def test_csp_layer_stacked_branches_equal_the_separate_branches_in_training(bf16: bool) -> None:
+def test_csp_layer_stacked_branches_equal_the_separate_branches_in_training(
+    bf16: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import copy
 
     from activescrew.detection.models.network_blocks import CSPLayer, _can_stack
@@ -350,6 +352,12 @@ def test_csp_layer_stacked_branches_equal_the_separate_branches_in_training(bf16
             assert torch.equal(b1, b2), name  # num_batches_tracked: one step each
         else:
             torch.testing.assert_close(b1, b2, rtol=1e-4 if bf16 else 1e-6, atol=1e-5 if bf16 else 1e-7, msg=name)
+    # with the opt-in CPU kernels running, each block keeps its own fused BatchNorm + SiLU
+    from activescrew.detection.models import network_blocks
+
+    with monkeypatch.context() as m:
+        m.setattr(network_blocks, "load_kernels", lambda: object())
+        assert not _can_stack(stacked.conv1, stacked.conv2)
     # eval mode (inference, export, parity with the official model) runs the branches separately
     stacked.eval()
     assert not _can_stack(stacked.conv1, stacked.conv2)

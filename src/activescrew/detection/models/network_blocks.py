@@ -14,7 +14,7 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from .cpu_kernels import load_kernels
-from .fused_bn_silu import BatchNormSiLUBF16, fused_bn_silu, fused_bn_silu_applies
+from .fused_bn_silu import fused_bn_silu, fused_bn_silu_applies
 
 Activation = Literal["silu", "relu", "lrelu"]
 
@@ -281,7 +281,10 @@ class CSPLayer(nn.Module):
 
 
 def _can_stack(first: ConvBNAct, second: ConvBNAct) -> bool:
-    """Whether two 1x1 blocks on the same input can run as one (training-mode BatchNorms only)."""
+    """Whether two 1x1 blocks on the same input can run as one (training-mode BatchNorms only, and not
+    while the opt-in CPU kernels are on: those fuse each block's BatchNorm + SiLU on their own tested path)."""
+    if load_kernels() is not None:
+        return False
     convs = (first.conv, second.conv)
     if any(c.kernel_size != (1, 1) or c.stride != (1, 1) or c.groups != 1 or c.bias is not None for c in convs):
         return False
@@ -312,10 +315,7 @@ def _stacked_conv_bn_act(x: torch.Tensor, first: ConvBNAct, second: ConvBNAct) -
     weight, bias = torch.cat((bn1.weight, bn2.weight)), torch.cat((bn1.bias, bn2.bias))
     running_mean = torch.cat((bn1.running_mean, bn2.running_mean))
     running_var = torch.cat((bn1.running_var, bn2.running_var))
-    if isinstance(first.act, SiLU) and fused_bn_silu_applies(y, bn1):
-        y = BatchNormSiLUBF16.apply(y, weight, bias, running_mean, running_var, float(bn1.momentum), float(bn1.eps))
-    else:
-        y = first.act(F.batch_norm(y, running_mean, running_var, weight, bias, True, bn1.momentum, bn1.eps))
+    y = first.act(F.batch_norm(y, running_mean, running_var, weight, bias, True, bn1.momentum, bn1.eps))
     with torch.no_grad():
         for bn, mean, var in zip(
             (bn1, bn2), running_mean.split(split), running_var.split(split), strict=True
