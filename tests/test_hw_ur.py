@@ -39,6 +39,7 @@ class FakeRobot:
         self.ik_ok = True
         self.ik_refuses: Any = None  # pose -> True where the controller finds no IK solution
         self.raise_on: str | None = None
+        self.wrist_flip: Any = None  # pose -> True where the controller's IK is on the other wrist branch
 
     def _log(self, *call: Any) -> None:
         self.calls.append(call)
@@ -64,7 +65,20 @@ class FakeRobot:
         return list(self.pose)
 
     def getActualQ(self) -> list[float]:
-        return [0.0, -1.57, 1.57, -1.57, -1.57, 0.0]
+        return self._joints(self.pose)
+
+    @staticmethod
+    def _joints(pose: list[float]) -> list[float]:
+        """Stand-in kinematics: joints that change smoothly with the TCP position."""
+        x, y, z = pose[:3]
+        return [0.5 * y, -1.57 + z, 1.57 - x, -1.57 + y, -1.57, 0.0]
+
+    def getInverseKinematics(self, pose: list[float], qnear: list[float]) -> list[float]:
+        self._log("getInverseKinematics", list(pose))
+        q = self._joints(pose)
+        if self.wrist_flip is not None and self.wrist_flip(pose):
+            q[4] += math.pi  # the other wrist branch, as past a wrist singularity
+        return q
 
     # control side
     def setTcp(self, pose: list[float]) -> bool:
@@ -225,6 +239,45 @@ def test_a_move_that_cannot_end_never_starts(refused_x: tuple[float, float], wha
     assert _moves(robot) == []
     arm.move_to(make_transform(start[:3, :3], start[:3, 3] + [0.05, 0, 0]))
     assert _moves(robot)
+
+
+def test_a_move_through_a_singularity_is_refused_before_anything_moves() -> None:
+    # the controller's IK changes wrist branch 0.09 m along the way: moveL would protective-stop there
+    robot = FakeRobot()
+    arm = _arm(robot)
+    start = arm.tcp_pose()
+    x0 = start[0, 3]
+    robot.wrist_flip = lambda pose: pose[0] > x0 + 0.09
+    with pytest.raises(UnreachablePose, match=r"singularity at \[0\.59.*joint 5 would turn 180 deg"):
+        arm.move_to(make_transform(start[:3, :3], start[:3, 3] + [0.2, 0, 0]))
+    assert _moves(robot) == []
+    assert arm.latched_fault is None  # a refusal, not a fault: the caller can plan another way
+    ik_poses = [c[1] for c in robot.calls if c[0] == "getInverseKinematics"]
+    steps = np.diff(np.array([p[:3] for p in ik_poses]), axis=0)
+    assert np.all(np.linalg.norm(steps, axis=1) <= 0.005 + 1e-12)  # followed in 5 mm sub-steps
+    arm.move_to(make_transform(start[:3, :3], start[:3, 3] + [0.05, 0, 0]))  # short of it: moves
+    assert _moves(robot)
+    # the same path with the check's threshold above a half turn is not refused
+    robot = FakeRobot()
+    arm = _arm(robot, max_joint_jump_rad=3.5)
+    robot.wrist_flip = lambda pose: pose[0] > x0 + 0.09
+    arm.move_to(make_transform(start[:3, :3], start[:3, 3] + [0.2, 0, 0]))
+    assert _moves(robot)
+
+
+def test_no_controller_ik_on_the_way_is_refused() -> None:
+    robot = FakeRobot()
+    arm = _arm(robot)
+    robot.getInverseKinematics = lambda pose, qnear: []  # type: ignore[method-assign]
+    with pytest.raises(UnreachablePose, match="no inverse kinematics solution on the way"):
+        arm.move_to(arm.tcp_pose() @ make_transform(translation=[0.02, 0, 0]))
+    assert _moves(robot) == []
+
+
+@pytest.mark.parametrize("field", ["max_joint_jump_rad", "singularity_substep_m", "singularity_substep_rad"])
+def test_singularity_check_settings_are_validated(field: str) -> None:
+    with pytest.raises(ValueError, match=field):
+        URConfig(host="192.0.2.10", **{field: 0.0})
 
 
 def test_hand_eye_file_gives_T_tcp_camera(tmp_path) -> None:

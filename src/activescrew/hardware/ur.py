@@ -14,7 +14,7 @@ import contextlib
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -71,6 +71,14 @@ class URConfig:
     reach_tolerance_m: float = 0.001  # a move is done when the TCP is this close to the target, m
     reach_tolerance_rad: float = math.radians(0.2)  # and this close in rotation, rad
     frequency_hz: float = -1.0  # RTDE frequency, Hz; -1: the controller's default (500 Hz on e-Series)
+    # Singularity check before a move: the controller's IK is followed along the straight TCP path in
+    # sub-steps of at most these sizes, from the actual joints, and a move in which one joint would turn
+    # more than max_joint_jump_rad within one sub-step (a wrist or elbow singularity, where moveL would
+    # protective-stop) is refused with UnreachablePose before anything moves. The same rule as the
+    # simulated arm's (SimConfig.max_joint_jump_rad, 5 mm / 1 deg sub-steps).
+    max_joint_jump_rad: float = 0.35  # rad per sub-step (20 deg)
+    singularity_substep_m: float = 0.005  # m
+    singularity_substep_rad: float = math.radians(1.0)  # rad
 
     def __post_init__(self) -> None:
         if not isinstance(self.host, str) or not self.host.strip():
@@ -78,7 +86,8 @@ class URConfig:
         T = check_transform(self.T_flange_tcp, "URConfig.T_flange_tcp")
         object.__setattr__(self, "T_flange_tcp", tuple(tuple(float(v) for v in row) for row in T))
         for name in ("speed_m_s", "acceleration_m_s2", "stop_deceleration_m_s2", "reach_tolerance_m",
-                     "reach_tolerance_rad"):  # fmt: skip
+                     "reach_tolerance_rad", "max_joint_jump_rad", "singularity_substep_m",
+                     "singularity_substep_rad"):  # fmt: skip
             value = getattr(self, name)
             if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"URConfig.{name} must be a positive finite number, got {value!r}")
@@ -201,6 +210,7 @@ class URArm(Arm):
         # a move that cannot end never starts: the controller accepts every planned segment end first
         for i, waypoint in enumerate(planned):
             self._check_pose_with_controller(waypoint, "target" if i == n_planned - 1 else "waypoint")
+        self._check_no_singularity(current, target)
         sent_target = False
         for i in range(n_planned + 3):
             # done once the target itself was commanded and reached (or the arm was there already)
@@ -238,6 +248,32 @@ class URArm(Arm):
         if not self._call("getInverseKinematicsHasSolution", pose):
             raise UnreachablePose(f"no inverse kinematics solution for {what} {np.round(pose, 4).tolist()}")
         return pose
+
+    def _check_no_singularity(self, current: FloatArray, target: FloatArray) -> None:
+        """Raise UnreachablePose where the straight TCP path from ``current`` to ``target`` (base frame)
+        passes a singularity: the controller's IK, followed from the actual joints in small sub-steps,
+        turns a joint by more than ``max_joint_jump_rad`` within one of them."""
+        cfg = self.config
+        substeps = replace(cfg.limits, max_step_translation_m=cfg.singularity_substep_m,
+                           max_step_rotation_rad=cfg.singularity_substep_rad)
+        q = self.joint_positions()
+        for waypoint in plan_steps(current, target, substeps):
+            pose = [float(v) for v in pose_to_ur(waypoint)]
+            solution = self._call("getInverseKinematics", pose, [float(v) for v in q])
+            q_next = np.asarray(solution if solution is not None else [], dtype=float).reshape(-1)
+            if q_next.shape != (6,) or not np.all(np.isfinite(q_next)):
+                raise UnreachablePose(f"the controller has no inverse kinematics solution on the way, at "
+                                      f"{np.round(pose, 4).tolist()}")
+            jumps = np.abs(q_next - q)
+            joint = int(np.argmax(jumps))
+            if jumps[joint] > cfg.max_joint_jump_rad:
+                raise UnreachablePose(
+                    f"the straight TCP path passes a singularity at {np.round(pose[:3], 4).tolist()} m: joint "
+                    f"{joint + 1} would turn {math.degrees(jumps[joint]):.0f} deg within "
+                    f"{cfg.singularity_substep_m * 1000:.0f} mm / {math.degrees(cfg.singularity_substep_rad):.0f} "
+                    "deg of tool motion (moveL would protective-stop); nothing was moved"
+                )
+            q = q_next
 
     def _reached(self, current: FloatArray, target: FloatArray) -> bool:
         dist = float(np.linalg.norm(current[:3, 3] - target[:3, 3]))
