@@ -271,7 +271,23 @@ def test_no_controller_ik_on_the_way_is_refused() -> None:
     robot.getInverseKinematics = lambda pose, qnear: []  # type: ignore[method-assign]
     with pytest.raises(UnreachablePose, match="no inverse kinematics solution on the way"):
         arm.move_to(arm.tcp_pose() @ make_transform(translation=[0.02, 0, 0]))
-    assert _moves(robot) == []
+
+    def script_error(pose: list[float], qnear: list[float]) -> list[float]:
+        raise RuntimeError("get_inverse_kin: no solution")
+
+    robot.getInverseKinematics = script_error  # type: ignore[method-assign]
+    with pytest.raises(UnreachablePose, match="no inverse kinematics solution on the way"):
+        arm.move_to(arm.tcp_pose() @ make_transform(translation=[0.02, 0, 0]))
+    assert _moves(robot) == [] and arm.latched_fault is None
+
+    def connection_lost(pose: list[float], qnear: list[float]) -> list[float]:
+        robot.connected = False
+        raise RuntimeError("RTDE connection reset")
+
+    robot.getInverseKinematics = connection_lost  # type: ignore[method-assign]
+    with pytest.raises(ArmError, match="connection"):  # the same error with the connection gone is a fault
+        arm.move_to(arm.tcp_pose() @ make_transform(translation=[0.02, 0, 0]))
+    assert _moves(robot) == [] and arm.latched_fault is not None
 
 
 @pytest.mark.parametrize("field", ["max_joint_jump_rad", "singularity_substep_m", "singularity_substep_rad"])

@@ -259,7 +259,13 @@ class URArm(Arm):
         q = self.joint_positions()
         for waypoint in plan_steps(current, target, substeps):
             pose = [float(v) for v in pose_to_ur(waypoint)]
-            solution = self._call("getInverseKinematics", pose, [float(v) for v in q])
+            try:
+                solution = self._control.getInverseKinematics(pose, [float(v) for v in q])
+            except RuntimeError:
+                # the controller's script raises where the pose has no solution; a lost connection or a
+                # stop latches here instead
+                self._check_state("move")
+                solution = None
             q_next = np.asarray(solution if solution is not None else [], dtype=float).reshape(-1)
             if q_next.shape != (6,) or not np.all(np.isfinite(q_next)):
                 raise UnreachablePose(f"the controller has no inverse kinematics solution on the way, at "
