@@ -5,7 +5,7 @@ import pytest
 
 from activescrew.geometry.camera import Intrinsics
 from activescrew.geometry.transforms import look_along
-from activescrew.mapping.fusion import FusionConfig, Observation, ViewRecord, fuse
+from activescrew.mapping.fusion import FusedScrew, FusionConfig, Observation, ViewRecord, drop_close_duplicates, fuse
 
 K = Intrinsics.d435(640, 480)
 UP = np.array([0.0, 0.0, 1.0])
@@ -66,9 +66,48 @@ def test_near_neighbours_stay_apart():
 
 def test_two_detections_in_one_view_are_two_screws_unless_their_heads_would_overlap():
     a = np.array([0.6, 0.1, 0.12])
-    cfg = FusionConfig(associate_radius_m=0.05)
+    # association alone (the final duplicate rule off): one view never sees a screw twice 8 mm apart
+    cfg = FusionConfig(associate_radius_m=0.05, final_duplicate_radius_m=0.0)
     screws = fuse([obs(a, 0), obs(a + [0.008, 0, 0], 0, aim=a)], cfg)
     assert len(screws) == 2
+
+
+def test_final_map_keeps_one_of_two_same_class_screws_closer_than_the_association_radius():
+    # a network's two boxes 6 mm apart on one nut in every view (head and washer, say) make two groups:
+    # one view never sees a screw twice, and 6 mm is more than the same-view duplicate radius
+    a = np.array([0.6, 0.1, 0.12])
+    observations = []
+    for v, t in enumerate((0, 15, 30)):
+        observations += [obs(a, v, cls="hex_nut", tilt=t, score=0.9),
+                         obs(a + [0.006, 0, 0], v, cls="hex_nut", tilt=t, score=0.7, aim=a)]
+    split = fuse(observations, FusionConfig(final_duplicate_radius_m=0.0))
+    assert len(split) == 2
+    screws = fuse(observations)
+    assert len(screws) == 1 and screws[0].confidence == max(s.confidence for s in split)
+    assert np.linalg.norm(screws[0].position_base_m - a) < 1e-3  # equally certain: the more confident stays
+    # another class that close, or the same class 12 mm away, is another screw
+    other = [o if i % 2 == 0 else obs(a + [0.006, 0, 0], o.view_id, cls="hex_screw", tilt=(0, 15, 30)[i // 2],
+                                       score=0.7, aim=a) for i, o in enumerate(observations)]
+    assert len(fuse(other)) == 2
+    far = [o if i % 2 == 0 else obs(a + [0.012, 0, 0], o.view_id, cls="hex_nut", tilt=(0, 15, 30)[i // 2],
+                                     score=0.7, aim=a) for i, o in enumerate(observations)]
+    assert len(fuse(far)) == 2
+    with pytest.raises(ValueError, match="final_duplicate_radius_m"):
+        FusionConfig(final_duplicate_radius_m=-0.001)
+
+
+def test_of_two_close_duplicates_the_more_certain_position_stays_whatever_the_confidence():
+    def screw(x_m: float, confidence: float, sigma_m: float, cls: str = "hex_nut") -> FusedScrew:
+        return FusedScrew(position_base_m=np.array([x_m, 0.0, 0.1]), axis_base=UP.copy(), class_name=cls,
+                          confidence=confidence, views=2, sigma_m=sigma_m, best_view_angle_deg=0.0, aligned=True)
+
+    aligned, confident, apart, other = (screw(0.5, 0.7, 0.0005), screw(0.507, 0.95, 0.004), screw(0.52, 0.9, 0.004),
+                                        screw(0.503, 0.9, 0.004, "hex_screw"))
+    kept = drop_close_duplicates([confident, apart, aligned, other], 0.010)
+    assert kept == [apart, aligned, other]  # order kept; 13 mm away and another class stay
+    tie = screw(0.507, 0.95, 0.0005)
+    assert drop_close_duplicates([aligned, tie], 0.010) == [tie]  # equal certainty: the more confident
+    assert drop_close_duplicates([confident, aligned], 0.0) == [confident, aligned]
 
 
 def test_duplicate_boxes_of_one_view_merge_also_across_classes():

@@ -49,6 +49,11 @@ class FusionConfig:
     miss_max_angle_deg: float = 50.0  # ...from at most this angle off its axis, deg
     miss_occlusion_m: float = 0.010  # ...and measured depth no nearer than this in front of it, m
     miss_radius_m: float = 0.025  # ...and the view has no detection at all this close to it, m
+    # final-map screws of one class closer than this are one screw that association split in two (two
+    # boxes of one view, or groups seeded with different classes); the one with the more certain position
+    # stays (then the more confident); 0 = off.
+    # The association radius: no two real screws of a pack are this close (chosen on packs 11000-11019), m
+    final_duplicate_radius_m: float = 0.010
 
     def __post_init__(self) -> None:
         if self.associate_radius_m <= 0 or self.associate_radius_other_class_m <= 0:
@@ -57,6 +62,10 @@ class FusionConfig:
             raise ValueError(
                 "FusionConfig.same_view_duplicate_radius_m must be >= 0 and below associate_radius_other_class_m, "
                 f"got {self.same_view_duplicate_radius_m}"
+            )
+        if not 0.0 <= self.final_duplicate_radius_m < 0.05:
+            raise ValueError(
+                f"FusionConfig.final_duplicate_radius_m must be in [0, 0.05) m, got {self.final_duplicate_radius_m}"
             )
         if self.weak_max_sigma_m <= 0:
             raise ValueError(f"FusionConfig.weak_max_sigma_m must be positive (m), got {self.weak_max_sigma_m}")
@@ -380,4 +389,23 @@ def fuse(
                 observations=support,
             )
         )
-    return out
+    return drop_close_duplicates(out, cfg.final_duplicate_radius_m)
+
+
+def drop_close_duplicates(screws: list[FusedScrew], radius_m: float) -> list[FusedScrew]:
+    """``screws`` without those that have a screw of the same class closer than ``radius_m`` (m) whose
+    position is more certain (smaller ``sigma_m``; equal: more confident); the order is kept. 0 keeps all.
+
+    Which of two duplicates is the screw is a question of position, so the position's certainty decides
+    (the aligned view's entry), not the detector's confidence."""
+    if radius_m <= 0:
+        return screws
+    kept: list[FusedScrew] = []
+    for s in sorted(screws, key=lambda s: (s.sigma_m, -s.confidence)):
+        if not any(
+            k.class_name == s.class_name and float(np.linalg.norm(k.position_base_m - s.position_base_m)) < radius_m
+            for k in kept
+        ):
+            kept.append(s)
+    keep = {id(s) for s in kept}
+    return [s for s in screws if id(s) in keep]

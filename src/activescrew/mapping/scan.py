@@ -588,6 +588,7 @@ class PackMapper:
                 drop_unreliable_single_view=False,
                 min_confidence=self.config.fusion.scan_min_confidence,
                 weak_mean_score=0.0,
+                final_duplicate_radius_m=0.0,
             )
             screws = fuse(self.observations, cfg)
         self.perception_ms["fusion"] += 1000 * (time.perf_counter() - t0)
