@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from activescrew.geometry.transforms import check_transform, rotation_from_rotvec, rotvec_from_rotation
+from activescrew.hardware.interfaces import UnreachablePose
 
 FloatArray = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -345,6 +347,48 @@ def plan_steps(
         previous = lim.limit_step(previous, T_tgt)
         steps.append(previous)
     return steps
+
+
+# moveL's straight TCP path is followed in sub-steps at most this long (m, rad); a joint that turns more
+# than MAX_JOINT_JUMP_RAD within one of them passes a singularity, which moveL cannot (rad)
+MOVEL_SUBSTEP_M = 0.005
+MOVEL_SUBSTEP_RAD = math.radians(1.0)
+MAX_JOINT_JUMP_RAD = 0.35
+
+
+def follow_straight_path(
+    T_current: ArrayLike,
+    T_target: ArrayLike,
+    q_start: ArrayLike,
+    ik_near: Callable[[FloatArray, FloatArray], ArrayLike | None],
+    substep_limits: SafetyLimits,
+    max_joint_jump_rad: float,
+    no_solution: str,
+    singularity_consequence: str,
+) -> FloatArray:
+    """The joints (rad) at ``T_target`` reached along the straight TCP path from ``T_current`` (base
+    frame), as moveL moves: ``ik_near(T_base_tcp, q_previous)`` solved at every sub-step of
+    ``substep_limits``, starting from ``q_start``. Raises UnreachablePose (nothing has moved) where a
+    sub-step has no solution (``no_solution`` leads the message) or a joint turns more than
+    ``max_joint_jump_rad`` within one (a singularity; ``singularity_consequence`` ends the message)."""
+    q = np.asarray(q_start, dtype=float).reshape(6)
+    for waypoint in plan_steps(T_current, T_target, substep_limits):
+        p = np.round(waypoint[:3, 3], 4).tolist()
+        solution = ik_near(waypoint, q)
+        q_next = np.asarray(solution if solution is not None else [], dtype=float).reshape(-1)
+        if q_next.shape != (6,) or not np.all(np.isfinite(q_next)):
+            raise UnreachablePose(f"{no_solution} at TCP position {p} m")
+        jumps = np.abs(q_next - q)
+        joint = int(np.argmax(jumps))
+        if jumps[joint] > max_joint_jump_rad:
+            raise UnreachablePose(
+                f"the straight TCP path passes a singularity at {p} m: joint {joint + 1} would turn "
+                f"{math.degrees(jumps[joint]):.0f} deg within {substep_limits.max_step_translation_m * 1000:.0f} mm "
+                f"/ {math.degrees(substep_limits.max_step_rotation_rad):.0f} deg of tool motion "
+                f"({singularity_consequence})"
+            )
+        q = q_next
+    return q
 
 
 def check_standoff(

@@ -30,7 +30,15 @@ from activescrew.geometry.transforms import (
 )
 from activescrew.hardware.config import load_hand_eye
 from activescrew.hardware.interfaces import Arm, ArmError, MoveResult, UnreachablePose
-from activescrew.hardware.safety import SafetyLimits, UnsafeMotion, plan_steps
+from activescrew.hardware.safety import (
+    MAX_JOINT_JUMP_RAD,
+    MOVEL_SUBSTEP_M,
+    MOVEL_SUBSTEP_RAD,
+    SafetyLimits,
+    UnsafeMotion,
+    follow_straight_path,
+    plan_steps,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -76,9 +84,9 @@ class URConfig:
     # more than max_joint_jump_rad within one sub-step (a wrist or elbow singularity, where moveL would
     # protective-stop) is refused with UnreachablePose before anything moves. The same rule as the
     # simulated arm's (SimConfig.max_joint_jump_rad, 5 mm / 1 deg sub-steps).
-    max_joint_jump_rad: float = 0.35  # rad per sub-step (20 deg)
-    singularity_substep_m: float = 0.005  # m
-    singularity_substep_rad: float = math.radians(1.0)  # rad
+    max_joint_jump_rad: float = MAX_JOINT_JUMP_RAD  # rad per sub-step (0.35, 20 deg)
+    singularity_substep_m: float = MOVEL_SUBSTEP_M  # m (5 mm)
+    singularity_substep_rad: float = MOVEL_SUBSTEP_RAD  # rad (1 deg)
 
     def __post_init__(self) -> None:
         if not isinstance(self.host, str) or not self.host.strip():
@@ -254,32 +262,24 @@ class URArm(Arm):
         passes a singularity: the controller's IK, followed from the actual joints in small sub-steps,
         turns a joint by more than ``max_joint_jump_rad`` within one of them."""
         cfg = self.config
-        substeps = replace(cfg.limits, max_step_translation_m=cfg.singularity_substep_m,
-                           max_step_rotation_rad=cfg.singularity_substep_rad)
-        q = self.joint_positions()
-        for waypoint in plan_steps(current, target, substeps):
-            pose = [float(v) for v in pose_to_ur(waypoint)]
+
+        def controller_ik(T_base_tcp: FloatArray, q_near: FloatArray) -> list[float] | None:
+            pose = [float(v) for v in pose_to_ur(T_base_tcp)]
             try:
-                solution = self._control.getInverseKinematics(pose, [float(v) for v in q])
+                return list(self._control.getInverseKinematics(pose, [float(v) for v in q_near]))
             except RuntimeError:
                 # the controller's script raises where the pose has no solution; a lost connection or a
                 # stop latches here instead
                 self._check_state("move")
-                solution = None
-            q_next = np.asarray(solution if solution is not None else [], dtype=float).reshape(-1)
-            if q_next.shape != (6,) or not np.all(np.isfinite(q_next)):
-                raise UnreachablePose(f"the controller has no inverse kinematics solution on the way, at "
-                                      f"{np.round(pose, 4).tolist()}")
-            jumps = np.abs(q_next - q)
-            joint = int(np.argmax(jumps))
-            if jumps[joint] > cfg.max_joint_jump_rad:
-                raise UnreachablePose(
-                    f"the straight TCP path passes a singularity at {np.round(pose[:3], 4).tolist()} m: joint "
-                    f"{joint + 1} would turn {math.degrees(jumps[joint]):.0f} deg within "
-                    f"{cfg.singularity_substep_m * 1000:.0f} mm / {math.degrees(cfg.singularity_substep_rad):.0f} "
-                    "deg of tool motion (moveL would protective-stop); nothing was moved"
-                )
-            q = q_next
+                return None
+
+        substeps = replace(cfg.limits, max_step_translation_m=cfg.singularity_substep_m,
+                           max_step_rotation_rad=cfg.singularity_substep_rad)
+        follow_straight_path(
+            current, target, self.joint_positions(), controller_ik, substeps, cfg.max_joint_jump_rad,
+            no_solution="the controller has no inverse kinematics solution on the way",
+            singularity_consequence="moveL would protective-stop; nothing was moved",
+        )
 
     def _reached(self, current: FloatArray, target: FloatArray) -> bool:
         dist = float(np.linalg.norm(current[:3, 3] - target[:3, 3]))

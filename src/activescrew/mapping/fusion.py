@@ -400,12 +400,13 @@ def drop_close_duplicates(screws: list[FusedScrew], radius_m: float) -> list[Fus
     (the aligned view's entry), not the detector's confidence."""
     if radius_m <= 0:
         return screws
-    kept: list[FusedScrew] = []
-    for s in sorted(screws, key=lambda s: (s.sigma_m, -s.confidence)):
+    kept: list[int] = []
+    for i in sorted(range(len(screws)), key=lambda i: (screws[i].sigma_m, -screws[i].confidence)):
+        s = screws[i]
         if not any(
-            k.class_name == s.class_name and float(np.linalg.norm(k.position_base_m - s.position_base_m)) < radius_m
+            screws[k].class_name == s.class_name
+            and float(np.linalg.norm(screws[k].position_base_m - s.position_base_m)) < radius_m
             for k in kept
         ):
-            kept.append(s)
-    keep = {id(s) for s in kept}
-    return [s for s in screws if id(s) in keep]
+            kept.append(i)
+    return [screws[i] for i in sorted(kept)]

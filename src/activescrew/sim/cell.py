@@ -31,7 +31,13 @@ from activescrew.hardware.interfaces import (
     RGBDFrame,
     UnreachablePose,
 )
-from activescrew.hardware.safety import UnsafeMotion, plan_steps
+from activescrew.hardware.safety import (
+    MOVEL_SUBSTEP_M,
+    MOVEL_SUBSTEP_RAD,
+    UnsafeMotion,
+    follow_straight_path,
+    plan_steps,
+)
 from activescrew.sim import ur10e
 from activescrew.sim.config import SimConfig, TexturedPlane
 from activescrew.sim.noise import GaussianBank, apply_colour_model, apply_depth_noise
@@ -118,11 +124,6 @@ def _truth_from_spec(spec: ScrewSpec, box: tuple[float, float, float, float] | N
     )
 
 
-# a step is followed along its straight TCP segment in sub-steps at most this long, as moveL moves (m, rad)
-MOVEL_SUBSTEP_M = 0.005
-MOVEL_SUBSTEP_RAD = math.radians(1.0)
-
-
 class SimArm(Arm):
     """The simulated UR10e. TCP = flange. Every move passes ``SafetyLimits.limit_step`` first."""
 
@@ -181,24 +182,12 @@ class SimArm(Arm):
         The closest IK solution at the end alone could be on another branch (a wrist flip), reached by a
         joint move whose TCP leaves the line. Raises UnreachablePose where the segment leaves the reach
         or passes a singularity."""
-        q = self._q
-        for waypoint in plan_steps(self.tcp_pose(), command, self._substep_limits):
-            q_next = ur10e.ik_closest(waypoint, q)
-            if q_next is None:
-                p = np.round(waypoint[:3, 3], 4).tolist()
-                raise UnreachablePose(f"UR10e cannot reach TCP position {p} m with this orientation "
-                                      f"(reach {ur10e.REACH_M} m, joints within +-360 deg)")
-            jumps = np.abs(q_next - q)
-            joint = int(np.argmax(jumps))
-            if jumps[joint] > self._cell.config.max_joint_jump_rad:
-                p = np.round(waypoint[:3, 3], 4).tolist()
-                raise UnreachablePose(
-                    f"the straight TCP path passes a singularity at {p} m: joint {joint + 1} would turn "
-                    f"{math.degrees(jumps[joint]):.0f} deg within {MOVEL_SUBSTEP_M * 1000:.0f} mm / "
-                    f"{math.degrees(MOVEL_SUBSTEP_RAD):.0f} deg of tool motion (a moveL cannot)"
-                )
-            q = q_next
-        return q
+        return follow_straight_path(
+            self.tcp_pose(), command, self._q, ur10e.ik_closest, self._substep_limits,
+            self._cell.config.max_joint_jump_rad,
+            no_solution=f"UR10e cannot reach this orientation (reach {ur10e.REACH_M} m, joints within +-360 deg)",
+            singularity_consequence="a moveL cannot",
+        )
 
     def _check_path_reachable(self, target: FloatArray) -> None:
         """As the UR adapter does, refuse a move that cannot end before taking its first step: every

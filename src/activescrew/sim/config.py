@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from activescrew.geometry.camera import Intrinsics
 from activescrew.geometry.transforms import make_transform
-from activescrew.hardware.safety import SafetyLimits
+from activescrew.hardware.safety import MAX_JOINT_JUMP_RAD, SafetyLimits
 
 
 def default_T_flange_camera() -> NDArray[np.float64]:
@@ -98,7 +98,7 @@ class SimConfig:
     collision_margin_m: float = 0.005  # clearance required between arm/camera and the scene, m
     # a step follows its straight TCP segment in sub-steps of at most 5 mm and 1 deg, as moveL does; a
     # joint turning more than this in one sub-step is a singularity moveL cannot pass: refused, rad
-    max_joint_jump_rad: float = 0.35
+    max_joint_jump_rad: float = MAX_JOINT_JUMP_RAD
     visible_fraction_threshold: float = 0.3  # below this a screw is marked crowd/difficult in datasets
     extra_planes: tuple[TexturedPlane, ...] = ()  # textured rectangles added to the scene (boards)
     with_pack: bool = True  # False leaves only the table (e.g. a calibration scene)
