@@ -88,8 +88,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pack-box-from-view", action="store_true",
                         help="plan over the faces of the pack box measured from an overview frame 1 m above the "
                              "pack (`map --pack-box view`), not over the pack's true surfaces")
+    parser.add_argument("--threads", type=int,
+                        help="torch CPU threads (default: torch's); maps differ in detail between thread counts")
     parser.add_argument("--json", dest="json_out", help="write the rows and the summary here")
     args = parser.parse_args(argv)
+    if args.threads is not None and args.threads < 1:
+        parser.error(f"--threads must be at least 1, got {args.threads}")
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
     args.no_box_refinement = False
     from activescrew.active.commands import load_box_refiner
 
@@ -116,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"Whole-pack map, {label}, packs {args.first_seed}..{args.first_seed + args.packs - 1}, "
         f"look-past views <= {args.look_past_views}, aligned-view boxes: {refiner_label}, planned over "
-        f"{'the box measured from an overview frame' if args.pack_box_from_view else 'the true surfaces'}\n"
+        f"{'the box measured from an overview frame' if args.pack_box_from_view else 'the true surfaces'}, "
+        f"{torch.get_num_threads()} torch threads\n"
     )
     print(
         "| pack | screws (truth / in sight / map) | recall | recall in sight | precision "
@@ -180,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.json_out:
         Path(args.json_out).write_text(
-            json.dumps({"detector": label, "box_refiner": refiner_label, "rows": rows, "summary": summary}, indent=1)
+            json.dumps({"detector": label, "box_refiner": refiner_label, "torch_threads": torch.get_num_threads(),
+                        "rows": rows, "summary": summary}, indent=1)
         )
     return 0
 

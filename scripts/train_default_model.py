@@ -48,7 +48,9 @@ def main() -> None:
     parser.add_argument("--views", choices=sorted(DATA), default="top", help="training views (stage ft640)")
     parser.add_argument("--init", default="runs/nano-sim-top/best",
                         help="checkpoint stage ft640 starts from (default: stage 1's best, epoch 36)")
+    parser.add_argument("--data", help="training folder (default: data/sim-top or data/sim-mixed, by --views)")
     parser.add_argument("--epochs", type=int, default=24)
+    parser.add_argument("--no-aug-epochs", type=int, help="final epochs without augmentation (default 4 base, 6 ft640)")
     parser.add_argument("--out", help="run folder (default runs/nano-sim-top or runs/ft640-VIEWS)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -59,7 +61,7 @@ def main() -> None:
         parser.error("stage base trains on top views; use --stage ft640 for --views mixed")
     out = args.out or ("runs/nano-sim-top" if base else f"runs/ft640-{args.views}")
     cfg = TrainConfig(
-        data=DATA[args.views],
+        data=args.data or DATA[args.views],
         val_data="data/sim-val-top",
         model="yolox-nano",
         weights=None if base else args.init,
@@ -69,7 +71,7 @@ def main() -> None:
         img_size=480 if base else 640,
         multiscale_range=5 if base else 3,
         warmup_epochs=1,
-        no_aug_epochs=4 if base else 6,
+        no_aug_epochs=args.no_aug_epochs if args.no_aug_epochs is not None else (4 if base else 6),
         eval_interval=4 if base else 3,
         threads=args.threads,
         augment=AugmentConfig(mosaic_scale=(0.5, 1.5), enable_mixup=False, mixup_prob=0.0),
