@@ -14,7 +14,7 @@ comparison: only the training views differ):
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views top      # runs/ft640-top
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed    # runs/ft640-mixed
 
-Stage 3 (the shipped checkpoint), stage 2 on mixed views continued for 10 epochs: 4 more with
+Stage 3 (tried, not shipped), stage 2 on mixed views continued for 10 epochs: 4 more with
 augmentation under a 48-epoch schedule, then 6 without augmentation at the final learning rate:
 
     cp -r runs/ft640-mixed runs/ft640-mixed-48
@@ -22,6 +22,13 @@ augmentation under a 48-epoch schedule, then 6 without augmentation at the final
         --resume --epochs 48 --stop-after-epoch 28
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed --out runs/ft640-mixed-48 \
         --resume --epochs 34
+
+Stage 4 (the shipped checkpoint), stage 2's best fine-tuned for 6 more epochs (3 with augmentation,
+3 without) on 2 000 new mixed views:
+
+    .venv/bin/activescrew sim dataset --out data/sim-mixed-2k --images 2000 --seed 300 --views mixed
+    .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed --data data/sim-mixed-2k \
+        --init runs/ft640-mixed/best --out runs/ft640-mixed2k --epochs 6 --no-aug-epochs 3 --threads 2
 
 The recipe is the paper's (§3.2.2) through `activescrew train`, with the official YOLOX-nano
 augmentation (Mosaic scale 0.5-1.5, no MixUp) instead of the large models' (scale 0.1-2.0, MixUp):

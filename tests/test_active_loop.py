@@ -397,9 +397,54 @@ def test_report_labels_every_localised_post_detection_box():
         {"target_fallbacks": -1},
         {"head_height_range_m": (0.01, 0.005)},
         {"partial_alignment_fractions": (0.5, 1.0)},
+        {"max_plane_incidence_deg": 0.0},
+        {"max_plane_incidence_deg": 95.0},
     ],
 )
 def test_config_rejects_values_that_cannot_work(bad):
     name = next(iter(bad))
     with pytest.raises(ValueError, match=name):
         ActiveLoopConfig(**bad)
+
+
+def test_a_plane_seen_edge_on_is_refused_as_a_failed_fit():
+    from activescrew.active.localize import fit_screw
+    from activescrew.geometry.plane import PlaneFitError
+
+    scene, arm = oblique_setup(0.0, 55.0)
+    frame = FakeCamera(scene, arm).read()
+    box = SceneDetector(scene, arm).detect(frame.rgb).boxes_xyxy[0]
+    fit = fit_screw(frame.rgb, frame.depth_m, box, frame.intrinsics)  # default limit 85 deg: kept
+    normal_base = frame.T_base_camera[:3, :3] @ fit.plane.normal
+    assert np.degrees(angle_between(normal_base, scene.normal)) < 1.0
+    # the same plane is about 55 deg from the line of sight: a 45 deg limit refuses it and says why
+    with pytest.raises(PlaneFitError, match=r"edge-on: its normal is 5\d\.\d deg from the box-centre ray \(limit 45"):
+        fit_screw(frame.rgb, frame.depth_m, box, frame.intrinsics, max_incidence_deg=45.0)
+
+
+def test_a_target_whose_plane_fit_fails_falls_back_to_the_next_nearest(monkeypatch):
+    import activescrew.active.loop as loop_module
+    from activescrew.geometry.plane import PlaneFitError
+
+    real_fit = loop_module.fit_screw
+    calls: dict = {"n": 0, "failed_box": None}
+
+    def first_fit_fails(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 1:  # the first target's background plane, as if seen edge-on
+            calls["failed_box"] = np.asarray(args[2], float)
+            raise PlaneFitError("background plane seen edge-on (test)")
+        return real_fit(*args, **kwargs)
+
+    monkeypatch.setattr(loop_module, "fit_screw", first_fit_fails)
+    scene, arm = oblique_setup(0.0, 35.0)
+    result = run_loop(scene, arm)
+    assert result.outcome == "converged", result.message
+    first = result.iterations[0]
+    kept_box = first.detections.boxes_xyxy[first.target_index].astype(float)
+    assert not np.allclose(kept_box, calls["failed_box"])  # the next-nearest box became the target
+    calls["n"] = 0
+    scene, arm = oblique_setup(0.0, 35.0)
+    strict = run_loop(scene, arm, config=ActiveLoopConfig(target_fallbacks=0))
+    assert strict.outcome == "plane_fit_failed" and "edge-on" in strict.message
+    assert arm.commands == []  # refused before any move

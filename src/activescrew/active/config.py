@@ -46,6 +46,9 @@ class ActiveLoopConfig:
     frame_retries: int = 3  # reads retried when a frame is missing or stale before aborting
     max_steps_per_move: int = 200  # safety-capped steps one move may take before it counts as unreachable
     screw_top_percentile: float = 90.0  # height percentile of the screw part taken as the head's top
+    # a background plane whose normal lies farther than this from the box-centre ray is seen edge-on (a
+    # vertical edge from above) and is refused as a failed plane fit, deg
+    max_plane_incidence_deg: float = 85.0
     seed: int = 0  # RANSAC seed; iteration i uses seed + i
     refine_boxes: bool = True  # tighten the post-detection boxes (False: keep the detector's boxes)
     # ...by the loop's box_refiner network when it has one, else to the raised depth region with this
@@ -67,6 +70,8 @@ class ActiveLoopConfig:
             raise ValueError(
                 f"partial_alignment_fractions must lie strictly between 0 and 1, got {self.partial_alignment_fractions}"
             )
+        if not 0.0 < self.max_plane_incidence_deg <= 90.0:
+            raise ValueError(f"max_plane_incidence_deg must lie in (0, 90], got {self.max_plane_incidence_deg}")
         if self.angle_tolerance_deg <= 0 or self.centre_tolerance_px <= 0:
             raise ValueError("angle_tolerance_deg and centre_tolerance_px must be positive")
 
@@ -83,4 +88,5 @@ class ActiveLoopConfig:
             "min_depth_m": self.min_depth_m,
             "max_depth_m": self.max_depth_m,
             "top_percentile": self.screw_top_percentile,
+            "max_incidence_deg": self.max_plane_incidence_deg,
         }

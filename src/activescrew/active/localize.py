@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from activescrew.geometry.camera import Intrinsics, box_point_to_pixel, deproject, depth_to_points
-from activescrew.geometry.plane import PlaneFit, fit_plane_ransac
+from activescrew.geometry.plane import PlaneFit, PlaneFitError, fit_plane_ransac
 from activescrew.perception.segment import ScrewSegmentation, segment_screw
 
 FloatArray = NDArray[np.float64]
@@ -79,6 +79,7 @@ def fit_screw(
     min_depth_m: float = 0.1,
     max_depth_m: float = 2.0,
     top_percentile: float = 90.0,
+    max_incidence_deg: float = 85.0,
     seed: int | None = 0,
 ) -> ScrewFit:
     """Split, fit the background plane, and place the screw's top centre on the box-centre ray.
@@ -86,7 +87,10 @@ def fit_screw(
     The top is the ``top_percentile`` height (above the plane) of the screw part's points in the
     central half of the box (the whole hull when the centre has no depth); the top centre is where
     the ray through the box centre meets the plane raised by that height. Raises SegmentationError,
-    TooFewPoints or PlaneFitError.
+    TooFewPoints or PlaneFitError; the latter also when the plane's normal lies more than
+    ``max_incidence_deg`` (deg) from the box-centre ray: a surface seen that nearly edge-on is no surface
+    the camera measured around the screw (points along a vertical edge seen from above), and its
+    intersection with the ray lies metres away.
     """
     seg = segment_screw(rgb, box_xyxy, margin_px)
     points = depth_to_points(depth_m, intrinsics, seg.background_mask, min_depth_m, max_depth_m)
@@ -113,6 +117,12 @@ def fit_screw(
     head_height = float(np.percentile(heights, top_percentile)) if heights.size else 0.0
     ray = box_centre_ray(box_xyxy, intrinsics)
     along = float(plane.normal @ ray)
+    incidence_deg = float(np.degrees(np.arccos(min(abs(along) / float(np.linalg.norm(ray)), 1.0))))
+    if incidence_deg > max_incidence_deg:
+        raise PlaneFitError(
+            f"background plane around box {np.round(np.asarray(box_xyxy, float), 1).tolist()} is seen edge-on: "
+            f"its normal is {incidence_deg:.1f} deg from the box-centre ray (limit {max_incidence_deg} deg)"
+        )
     # a ray grazing the surface has no stable intersection; fall back to the plane's point
     top = plane.point.copy() if abs(along) < 1e-6 else ray * (plane.offset_m + head_height) / along
     return ScrewFit(seg, points, plane, top, head_height, int(heights.size))

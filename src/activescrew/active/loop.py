@@ -257,8 +257,9 @@ class ActiveScrewDetector:
             try:
                 fit = self._fit_target(frame, detections.boxes_xyxy[candidate], index)
             except _Abort as exc:
-                # a box Otsu cannot split is rarely a screw: the next-nearest box is the better target
-                if kept is None and (exc.outcome != "segmentation_failed" or attempt >= last):
+                # a box Otsu cannot split is rarely a screw, and one whose background gives no plane
+                # (seen edge-on, too few inliers) gives no normal: the next-nearest box is the better target
+                if kept is None and (exc.outcome not in ("segmentation_failed", "plane_fit_failed") or attempt >= last):
                     raise
                 log.info("box %d not segmented (%s)", candidate, exc.message)
                 continue
