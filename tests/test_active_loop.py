@@ -448,3 +448,17 @@ def test_a_target_whose_plane_fit_fails_falls_back_to_the_next_nearest(monkeypat
     strict = run_loop(scene, arm, config=ActiveLoopConfig(target_fallbacks=0))
     assert strict.outcome == "plane_fit_failed" and "edge-on" in strict.message
     assert arm.commands == []  # refused before any move
+
+
+def test_the_view_the_last_allowed_move_reached_counts_when_it_is_aligned():
+    scene, arm = oblique_setup(0.0, 30.0)
+    result = run_loop(scene, arm, config=ActiveLoopConfig(max_iterations=1))
+    # one move allowed; the capture after it meets the tolerance, so the run converged there
+    assert len(result.iterations) == 2 and result.iterations[0].angle_error_deg > 10
+    assert result.iterations[-1].angle_error_deg < 1.0
+    assert result.outcome == "converged" and "after 1 moves" in result.message
+    assert np.degrees(angle_between(result.post_T_base_camera[:3, 2], -scene.normal)) < 1.0
+    # a tolerance no view meets still ends not_converged, post-detected from the last view
+    scene, arm = oblique_setup(0.0, 30.0)
+    strict = run_loop(scene, arm, config=ActiveLoopConfig(max_iterations=1, angle_tolerance_deg=1e-6))
+    assert strict.outcome == "not_converged" and strict.post_detected and len(strict.iterations) == 2

@@ -16,7 +16,7 @@ class ActiveLoopConfig:
     standoff_m: float = 0.30  # camera distance from the target screw's top along its normal after a move, m
     angle_tolerance_deg: float = 1.0  # converged when optical axis and -normal differ by less than this, deg
     centre_tolerance_px: float = 12.0  # ...and the target box centre is this close to the principal point, px
-    max_iterations: int = 5  # capture/fit/move cycles before reporting not_converged
+    max_iterations: int = 5  # capture/fit/move cycles; then one more capture: converged if aligned, else not_converged
     margin_px: int = 10  # relaxed crop around the target box for Otsu (paper §3.1: 10 px)
     widen_margins_px: tuple[int, ...] = (20, 40)  # crop margins tried in turn when background points are too few
     min_background_points: int = 60  # fewer background depth points than this cannot fit a plane

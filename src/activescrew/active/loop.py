@@ -182,6 +182,10 @@ class ActiveScrewDetector:
             # not converged: localise from the view the last move reached
             final = self._observe(cfg.max_iterations, previous_target, for_post=True)
             iterations.append(final)
+            if self._aligned(final):  # the last move arrived: the view it reached meets the tolerance
+                return self._post_detect(
+                    "converged", f"aligned within tolerance after {cfg.max_iterations} moves", iterations, final
+                )
             if self._partially_aligned(iterations[:-1]):
                 return self._post_detect(
                     "partially_aligned",

@@ -15,8 +15,8 @@ from activescrew.perception.segment import ScrewSegmentation
 FloatArray = NDArray[np.float64]
 
 OUTCOMES = (
-    "converged",  # aligned within tolerance; post-detection done
-    "not_converged",  # max_iterations reached; post-detection done on the last view
+    "converged",  # aligned within tolerance (also in the view the last allowed move reached); post-detection done
+    "not_converged",  # max_iterations moves made and the view they reached is still off; post-detection done there
     "partially_aligned",  # the aligned pose is out of the arm's reach; post-detection from the nearest it reached
     "no_screws",  # nothing detected, also after backing off
     "too_few_background_points",  # the crop has too little valid depth around the screw, also widened
