@@ -9,6 +9,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from activescrew.geometry.camera import Intrinsics, box_point_to_pixel, deproject, depth_to_points
 from activescrew.geometry.plane import PlaneFit, PlaneFitError, fit_plane_ransac
+from activescrew.geometry.transforms import angle_between
 from activescrew.perception.segment import ScrewSegmentation, segment_screw
 
 FloatArray = NDArray[np.float64]
@@ -117,7 +118,8 @@ def fit_screw(
     head_height = float(np.percentile(heights, top_percentile)) if heights.size else 0.0
     ray = box_centre_ray(box_xyxy, intrinsics)
     along = float(plane.normal @ ray)
-    incidence_deg = float(np.degrees(np.arccos(min(abs(along) / float(np.linalg.norm(ray)), 1.0))))
+    angle = angle_between(plane.normal, ray)
+    incidence_deg = float(np.degrees(min(angle, np.pi - angle)))  # the normal's sign is arbitrary
     if incidence_deg > max_incidence_deg:
         raise PlaneFitError(
             f"background plane around box {np.round(np.asarray(box_xyxy, float), 1).tolist()} is seen edge-on: "

@@ -265,7 +265,7 @@ class ActiveScrewDetector:
                 # (seen edge-on, too few inliers) gives no normal: the next-nearest box is the better target
                 if kept is None and (exc.outcome not in ("segmentation_failed", "plane_fit_failed") or attempt >= last):
                     raise
-                log.info("box %d not segmented (%s)", candidate, exc.message)
+                log.info("box %d not fitted (%s): trying the next-nearest", candidate, exc.message)
                 continue
             if not judge_head or self._plausible_head(fit[0]):
                 kept = (candidate, fit)
