@@ -205,8 +205,25 @@ def test_single_unreliable_sighting_is_dropped_only_when_asked():
     o = obs(p, 0, tilt=10)
     cut = Observation(**{**o.__dict__, "truncated": True})
     assert fuse([cut]) == []
-    kept = fuse([cut], FusionConfig(drop_unreliable_single_view=False))
+    kept = fuse([cut], FusionConfig(min_views_all_unreliable=1))
     assert len(kept) == 1 and kept[0].needs_revisit
+
+
+def unreliable(point, view_id, tilt):
+    return Observation(**{**obs(point, view_id, tilt=tilt).__dict__, "truncated": True})
+
+
+def test_screws_seen_only_through_unreliable_boxes_need_enough_views():
+    p = np.array([0.5, 0.0, 0.1])
+    two = [unreliable(p, 0, 0.0), unreliable(p, 1, 5.0)]
+    assert fuse(two) == []  # default: 3 views
+    assert len(fuse(two, FusionConfig(min_views_all_unreliable=2))) == 1
+    three = two + [unreliable(p, 2, 10.0)]
+    assert len(fuse(three)) == 1
+    # one reliable box among them is enough
+    assert len(fuse([two[0], obs(p, 1, tilt=5.0)])) == 1
+    with pytest.raises(ValueError, match="min_views_all_unreliable"):
+        FusionConfig(min_views_all_unreliable=0)
 
 
 def test_oblique_box_centre_is_taken_at_mid_height_of_the_head():

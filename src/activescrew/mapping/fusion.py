@@ -39,7 +39,11 @@ class FusionConfig:
     aligned_angle_deg: float = 3.0  # a view this close to the screw's axis counts as aligned, deg
     min_confidence: float = 0.5  # final-map screws below this confidence are dropped (chosen on packs 11000-11007)
     scan_min_confidence: float = 0.35  # ...and while scanning, so that alignments and revisits can still confirm them
-    drop_unreliable_single_view: bool = True  # drop screws seen in one view only, with an unreliable box
+    # screws whose every box is unreliable (cut by the border, too long, or off the measured depth) need
+    # this many views: 1 keeps them all, 2 drops single sightings (the rule before this version); 3: heads
+    # seen side-on above a flange's front face came back in 2 views (chosen on packs 11000-11019: 5 of
+    # the truth double's 9 wrong entries and 2 of the network's 7 went, no matched screw), -
+    min_views_all_unreliable: int = 3
     # final-map screws whose detections score below this on average... (0 = off; chosen on packs 11000-11019)
     weak_mean_score: float = 0.5
     # ...and whose fused position is less certain than this are dropped: many weak detections make a
@@ -67,6 +71,8 @@ class FusionConfig:
             raise ValueError(
                 f"FusionConfig.final_duplicate_radius_m must be in [0, 0.05) m, got {self.final_duplicate_radius_m}"
             )
+        if self.min_views_all_unreliable < 1:
+            raise ValueError(f"FusionConfig.min_views_all_unreliable must be >= 1, got {self.min_views_all_unreliable}")
         if self.weak_max_sigma_m <= 0:
             raise ValueError(f"FusionConfig.weak_max_sigma_m must be positive (m), got {self.weak_max_sigma_m}")
         for name in ("min_confidence", "scan_min_confidence", "weak_mean_score"):
@@ -370,7 +376,7 @@ def fuse(
         confidence = share * noisy_or * (len(seen) + 1) / (len(seen) + 1 + misses)
         if confidence < cfg.min_confidence:
             continue
-        if cfg.drop_unreliable_single_view and len(seen) == 1 and all(o.truncated for o in support):
+        if len(seen) < cfg.min_views_all_unreliable and all(o.truncated for o in support):
             continue
         sigma_m = float(1.0 / math.sqrt(w.sum()))
         if float(np.mean([o.score for o in support])) < cfg.weak_mean_score and sigma_m > cfg.weak_max_sigma_m:

@@ -585,7 +585,7 @@ class PackMapper:
             # while scanning, keep single unreliable and weak sightings: they are what alignments and revisits are for
             cfg = replace(
                 self.config.fusion,
-                drop_unreliable_single_view=False,
+                min_views_all_unreliable=1,
                 min_confidence=self.config.fusion.scan_min_confidence,
                 weak_mean_score=0.0,
                 final_duplicate_radius_m=0.0,
