@@ -136,6 +136,19 @@ def test_experiment_with_truth_boxes_scores_both_rows_near_perfect(tmp_path):
         assert doc[name]["at_loop_conf"]["mAP50"] == doc[name]["mAP50"]
 
 
+def test_experiment_sets_and_records_the_thread_count(tmp_path):
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        doc = _experiment(tmp_path, "--truth-detector", "--threads", "1")
+        assert doc["torch_threads"] == 1 and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(SystemExit, match="--threads must be at least 1, got 0"):
+        main(["experiment", "active-vs-static", "--scenes", "1", "--truth-detector", "--threads", "0"])
+
+
 def test_experiment_scores_the_network_at_the_eval_threshold(tmp_path):
     doc = _experiment(tmp_path, "--conf", "0.5")
     for name in ("static", "active"):

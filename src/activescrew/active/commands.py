@@ -91,6 +91,11 @@ def configure_experiment(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=10_000, help="first pack seed (10000, outside training seeds)")
     parser.add_argument("--json", dest="json_out", help="write the JSON here")
     parser.add_argument(
+        "--threads", type=int, metavar="N",
+        help="torch CPU threads (default: torch's); recorded in the JSON, since loop runs can differ in detail "
+             "between thread counts",
+    )
+    parser.add_argument(
         "--eval-conf", type=float, default=0.001,
         help="score threshold of the detection pass that mAP is computed from (0.001, as `activescrew eval`); "
              "the loop itself runs at --conf",
@@ -293,6 +298,12 @@ def run_demo(args: argparse.Namespace) -> int:
     return _run_sim(args, str(out), str(out / "result.json"), f"activescrew demo: simulated pack {args.seed}")
 
 
+def _torch_threads() -> int | None:
+    """torch's CPU thread count, if torch is already loaded (None: the run never used it)."""
+    torch = sys.modules.get("torch")
+    return int(torch.get_num_threads()) if torch is not None else None
+
+
 def run_experiment(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -301,6 +312,12 @@ def run_experiment(args: argparse.Namespace) -> int:
     from activescrew.detection.evaluate import coco_map
     from activescrew.sim import SimCell
 
+    if args.threads is not None:
+        if args.threads < 1:
+            raise SystemExit(f"--threads must be at least 1, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
     config = _loop_config(args)
     refinement = config.refine_boxes
     refiner, refiner_label = load_box_refiner(args)
@@ -357,6 +374,7 @@ def run_experiment(args: argparse.Namespace) -> int:
         "detector": label,
         "box_refinement": refinement,
         "box_refiner": refiner_label if refinement else None,
+        "torch_threads": _torch_threads(),
         "scenes": scenes,
     }
     for name in ("static", "active"):
