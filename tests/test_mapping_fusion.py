@@ -200,6 +200,24 @@ def test_views_that_should_have_seen_a_detection_lower_its_confidence():
     assert len(fuse([ghost], views=occluded)) == 1  # something was in front of it: no evidence against it
 
 
+def test_a_neighbours_detection_does_not_excuse_a_miss():
+    p = np.array([0.5, 0.0, 0.1])
+    views = [ViewRecord(v, camera_over(p, 4 * v), K, np.full((480, 640), 0.3, np.float32)) for v in (1, 2, 3, 4, 5)]
+
+    def seen_with(other_m):
+        # the ghost in view 0, and in every other view one detection other_m (m) away from it
+        others = [obs(p + [other_m, 0.0, 0.0], v.view_id, aim=p) for v in views]
+        return [s for s in fuse([obs(p, 0, tilt=10), *others], views=views) if s.views == 1]
+
+    assert seen_with(0.018) == []  # a neighbour 18 mm away (screws stand >= 21 mm apart): still misses
+    with_old_radius = fuse(
+        [obs(p, 0, tilt=10), *[obs(p + [0.018, 0.0, 0.0], v.view_id, aim=p) for v in views]],
+        FusionConfig(miss_radius_m=0.025),
+        views=views,
+    )
+    assert len([s for s in with_old_radius if s.views == 1]) == 1  # the 25 mm radius excused them
+
+
 def test_single_unreliable_sighting_is_dropped_only_when_asked():
     p = np.array([0.5, 0.0, 0.1])
     o = obs(p, 0, tilt=10)

@@ -52,7 +52,10 @@ class FusionConfig:
     miss_margin: float = 0.05  # a view "should have seen" a screw this far (image fraction) inside, -
     miss_max_angle_deg: float = 50.0  # ...from at most this angle off its axis, deg
     miss_occlusion_m: float = 0.010  # ...and measured depth no nearer than this in front of it, m
-    miss_radius_m: float = 0.025  # ...and the view has no detection at all this close to it, m
+    # ...and the view has no detection at all this close to it: above the association radius, below the
+    # closest two screws of a pack (21 mm), so a neighbour's detection excuses no miss (chosen on packs
+    # 11000-11039: 3 of 14 wrong entries went at 8-20 mm, none of 2 587 matched screws; 25 mm before), m
+    miss_radius_m: float = 0.015
     # final-map screws of one class closer than this are one screw that association split in two (two
     # boxes of one view, or groups seeded with different classes); the one with the more certain position
     # stays (then the more confident); 0 = off.
