@@ -204,31 +204,24 @@ def test_a_neighbours_detection_does_not_excuse_a_miss():
     p = np.array([0.5, 0.0, 0.1])
     views = [ViewRecord(v, camera_over(p, 4 * v), K, np.full((480, 640), 0.3, np.float32)) for v in (1, 2, 3, 4, 5)]
 
-    def seen_with(other_m):
+    def seen_with(other_m, config=None):
         # the ghost in view 0, and in every other view one detection other_m (m) away from it
         others = [obs(p + [other_m, 0.0, 0.0], v.view_id, aim=p) for v in views]
-        return [s for s in fuse([obs(p, 0, tilt=10), *others], views=views) if s.views == 1]
+        return [s for s in fuse([obs(p, 0, tilt=10), *others], config, views=views) if s.views == 1]
 
     assert seen_with(0.018) == []  # a neighbour 18 mm away (screws stand >= 21 mm apart): still misses
-    with_old_radius = fuse(
-        [obs(p, 0, tilt=10), *[obs(p + [0.018, 0.0, 0.0], v.view_id, aim=p) for v in views]],
-        FusionConfig(miss_radius_m=0.025),
-        views=views,
-    )
-    assert len([s for s in with_old_radius if s.views == 1]) == 1  # the 25 mm radius excused them
-
-
-def test_single_unreliable_sighting_is_dropped_only_when_asked():
-    p = np.array([0.5, 0.0, 0.1])
-    o = obs(p, 0, tilt=10)
-    cut = Observation(**{**o.__dict__, "truncated": True})
-    assert fuse([cut]) == []
-    kept = fuse([cut], FusionConfig(min_views_all_unreliable=1))
-    assert len(kept) == 1 and kept[0].needs_revisit
+    assert len(seen_with(0.018, FusionConfig(miss_radius_m=0.025))) == 1  # the 25 mm radius excused them
 
 
 def unreliable(point, view_id, tilt):
     return Observation(**{**obs(point, view_id, tilt=tilt).__dict__, "truncated": True})
+
+
+def test_single_unreliable_sighting_is_dropped_only_when_asked():
+    cut = unreliable(np.array([0.5, 0.0, 0.1]), 0, tilt=10)
+    assert fuse([cut]) == []
+    kept = fuse([cut], FusionConfig(min_views_all_unreliable=1))
+    assert len(kept) == 1 and kept[0].needs_revisit
 
 
 def test_screws_seen_only_through_unreliable_boxes_need_enough_views():
