@@ -8,7 +8,7 @@ the network. A match is the same class within 5 mm (one-to-one, closest first). 
 simulated UR10e's joint motion under the default safety limits (joint speed cap 0.5 rad/s; the
 same joint moves at the UR10e's top joint speeds are shown too); perception is measured wall time
 on this machine (rendering counts as "capture"). "In sight" screws are those some reachable,
-collision-free probe view (along the axis, and 30 or 50 deg off it) sees at least 30 % of
+collision-free probe view (along the axis, and 30, 50 or 66 deg off it) sees at least 30 % of
 (``screws_in_sight``); the rest lie under busbars, covers or cables. Recall over them is shown
 beside the recall over all screws, which is what the target is about.
 """

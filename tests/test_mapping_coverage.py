@@ -89,7 +89,7 @@ def test_the_chosen_look_past_view_reveals_hidden_surface():
     assert choice is not None
     T, gain = choice
     tilt = np.degrees(np.arccos(-T[2, 2]))
-    assert 20 < tilt < 55  # from the side, not from above again
+    assert 20 < tilt < max(cfg.tilts_deg) + 1e-6  # from the side, not from above again
     views.append(capture(1, T))
     update_coverage(s, views[1:], cfg)
     revealed = hidden_before - int(s.hidden.sum())

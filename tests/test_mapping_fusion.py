@@ -282,3 +282,30 @@ def test_many_weak_oblique_detections_do_not_make_a_screw_but_an_aligned_view_do
     assert len(fuse([obs(p, v, tilt=t, score=0.8, azimuth=a) for v, (t, a) in enumerate(((40, 0), (45, 90)))])) == 1
     with pytest.raises(ValueError, match="weak_max_sigma_m"):
         FusionConfig(weak_max_sigma_m=0.0)
+
+
+def test_a_screw_seen_only_steeply_is_mapped_from_those_views_alone():
+    cfg = FusionConfig()
+    p, q = np.array([0.5, 0.0, 0.1]), np.array([0.5, 0.06, 0.1])
+    steep = obs(p, 0, tilt=60)  # beyond max_view_angle_deg, within steep_only_max_view_angle_deg
+    assert cfg.max_view_angle_deg < steep.view_angle_deg < cfg.steep_only_max_view_angle_deg
+    screws = fuse([steep, obs(q, 1), obs(q, 2, tilt=20)])
+    assert len(screws) == 2
+    lone = next(s for s in screws if np.linalg.norm(s.position_base_m - p) < 1e-9)
+    assert lone.views == 1 and lone.needs_revisit
+    # turned off, or steeper than the limit: only the other screw
+    assert len(fuse([steep, obs(q, 1)], FusionConfig(steep_only_max_view_angle_deg=cfg.max_view_angle_deg))) == 1
+    assert len(fuse([obs(p, 0, tilt=75), obs(q, 1)])) == 1
+
+
+def test_a_steep_sighting_of_a_mapped_screw_adds_no_second_entry():
+    p = np.array([0.5, 0.0, 0.1])
+    regular = [obs(p, 0), obs(p, 1, tilt=30)]
+    # the other class 8 mm off: its own group, but within the association radius of the mapped screw
+    screws = fuse(regular + [obs(p, 2, cls="hex_nut", tilt=60, offset=(0.008, 0.0, 0.0))])
+    assert [(s.class_name, s.views) for s in screws] == [("hex_screw", 2)]
+    # 25 mm off it is another screw
+    screws = fuse(regular + [obs(p, 2, cls="hex_nut", tilt=60, offset=(0.025, 0.0, 0.0))])
+    assert sorted(s.class_name for s in screws) == ["hex_nut", "hex_screw"]
+    with pytest.raises(ValueError, match="steep_only_max_view_angle_deg"):
+        FusionConfig(steep_only_max_view_angle_deg=40.0)

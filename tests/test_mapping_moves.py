@@ -1,11 +1,15 @@
-"""The mapper's way back to its start pose when the direct move is refused (no simulator needed)."""
+"""The mapper without a simulator: its way back to the start pose when the direct move is refused, and
+which sightings it aligns with."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from activescrew.geometry.camera import Intrinsics
+from activescrew.geometry.transforms import look_along
 from activescrew.hardware.interfaces import CollisionError, MoveResult
 from activescrew.hardware.safety import SafetyLimits
+from activescrew.mapping.fusion import Observation
 from activescrew.mapping.plan import ScanPlan
 from activescrew.mapping.scan import MapConfig, PackMapper
 
@@ -67,3 +71,21 @@ def test_without_a_recorded_path_the_refusal_is_reported() -> None:
     error = mapper._go_home()
     assert error is not None and "post" in error
     np.testing.assert_allclose(arm.tcp_pose(), _at(0.1, 0.1), atol=1e-9)
+
+
+def test_a_screw_seen_only_steeply_is_mapped_but_not_aligned_with() -> None:
+    """Its aligned view would not see it: the part beside it that hid it from every other view is in the way."""
+    mapper, _ = _mapper()
+    p, t = np.array([0.5, 0.0, 0.1]), np.radians(60.0)
+    T = look_along(np.array([np.sin(t), 0.0, np.cos(t)]), p, 0.4, np.array([0.0, 1.0, 0.0]))
+    mapper.observations.append(
+        Observation(
+            position_base_m=p, axis_base=np.array([0.0, 0.0, 1.0]), class_name="hex_nut", score=0.9,
+            view_id=0, T_base_camera=T, plane_inliers=300, box_xyxy=np.array([300.0, 220.0, 340.0, 250.0]),
+            intrinsics=Intrinsics.d435(640, 480),
+        )
+    )
+    assert mapper._fuse(negative_evidence=False) == []  # while scanning: nothing to align with
+    mapped = mapper._fuse()
+    assert len(mapped) == 1 and mapped[0].needs_revisit
+    np.testing.assert_allclose(mapped[0].position_base_m, p)

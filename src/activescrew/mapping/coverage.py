@@ -36,7 +36,9 @@ class CoverageConfig:
     occlusion_tolerance_m: float = 0.012  # depth this much nearer than the surface = something in front, m
     max_view_angle_deg: float = 60.0  # a capture sees a sample only this close to its normal, deg
     image_margin: float = 0.03  # ...and this far (image fraction) inside the image
-    tilts_deg: tuple[float, ...] = (25.0, 40.0, 50.0)  # look-past views: angles off the surface normal, deg
+    # look-past views: angles off the surface normal; 60 since fusion maps screws seen only steeply
+    # (FusionConfig.steep_only_max_view_angle_deg), deg
+    tilts_deg: tuple[float, ...] = (25.0, 40.0, 50.0, 60.0)
     azimuths: int = 8  # ...at this many directions around it
     standoff_m: float = 0.38  # ...at this distance from the hidden region's centre, m
     min_gain_samples: int = 6  # a look-past view must newly see this many hidden samples (~cm^2 at 1 cm)

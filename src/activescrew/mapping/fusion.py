@@ -10,7 +10,7 @@ penalised), the class is voted, and the axis comes from the best-aligned plane f
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,6 +36,10 @@ class FusionConfig:
     truncated_factor: float = 10.0  # sigma multiplier for boxes cut by the image border
     size_power: float = 4.0  # weight x (box size / the screw's largest box)^power: hiding shrinks boxes
     max_view_angle_deg: float = 52.0  # detections seen more obliquely are not fused (box centre off), deg
+    # ...except that a screw detected only from views up to this angle (beside a busbar's edge, where no
+    # other view sees it) is mapped from those alone, when no mapped screw lies within associate_radius_m;
+    # max_view_angle_deg turns it off (chosen on packs 11000-11039), deg
+    steep_only_max_view_angle_deg: float = 66.0
     aligned_angle_deg: float = 3.0  # a view this close to the screw's axis counts as aligned, deg
     min_confidence: float = 0.5  # final-map screws below this confidence are dropped (chosen on packs 11000-11007)
     scan_min_confidence: float = 0.35  # ...and while scanning, so that alignments and revisits can still confirm them
@@ -78,6 +82,11 @@ class FusionConfig:
             raise ValueError(f"FusionConfig.min_views_all_unreliable must be >= 1, got {self.min_views_all_unreliable}")
         if self.weak_max_sigma_m <= 0:
             raise ValueError(f"FusionConfig.weak_max_sigma_m must be positive (m), got {self.weak_max_sigma_m}")
+        if not 0.0 < self.max_view_angle_deg <= self.steep_only_max_view_angle_deg <= 90.0:
+            raise ValueError(
+                "FusionConfig: need 0 < max_view_angle_deg <= steep_only_max_view_angle_deg <= 90 (deg), got "
+                f"{self.max_view_angle_deg} and {self.steep_only_max_view_angle_deg}"
+            )
         for name in ("min_confidence", "scan_min_confidence", "weak_mean_score"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"FusionConfig.{name} must be in [0, 1), got {getattr(self, name)}")
@@ -344,8 +353,29 @@ def fuse(
     config: FusionConfig | None = None,
     views: list[ViewRecord] | None = None,
 ) -> list[FusedScrew]:
-    """Unique screws from all observations; ``views`` adds negative evidence to the confidence."""
+    """Unique screws from all observations; ``views`` adds negative evidence to the confidence.
+
+    Observations up to ``max_view_angle_deg`` are fused; then screws that only steeper observations (up
+    to ``steep_only_max_view_angle_deg``) saw are added where no fused screw lies within the association
+    radius.
+    """
     cfg = config or FusionConfig()
+    screws = _fuse_up_to(observations, cfg, views)
+    if cfg.steep_only_max_view_angle_deg <= cfg.max_view_angle_deg:
+        return screws
+    steep_cfg = replace(cfg, max_view_angle_deg=cfg.steep_only_max_view_angle_deg)
+    return screws + [
+        s
+        for s in _fuse_up_to(observations, steep_cfg, views)
+        if all(o.view_angle_deg > cfg.max_view_angle_deg for o in s.observations)
+        and all(float(np.linalg.norm(s.position_base_m - k.position_base_m)) > cfg.associate_radius_m for k in screws)
+    ]
+
+
+def _fuse_up_to(
+    observations: list[Observation], cfg: FusionConfig, views: list[ViewRecord] | None
+) -> list[FusedScrew]:
+    """``fuse`` over the observations seen within ``cfg.max_view_angle_deg``."""
     observations = [o for o in observations if o.view_angle_deg <= cfg.max_view_angle_deg]
     out: list[FusedScrew] = []
     per_view: dict[int, list[FloatArray]] = {}

@@ -582,9 +582,11 @@ class PackMapper:
         if negative_evidence:
             screws = fuse(self.observations, self.config.fusion, self.view_records)
         else:
-            # while scanning, keep single unreliable and weak sightings: they are what alignments and revisits are for
+            # while scanning, keep single unreliable and weak sightings: they are what alignments and revisits are
+            # for; steep-only sightings are not (their aligned views see nothing: the part beside them is in the way)
             cfg = replace(
                 self.config.fusion,
+                steep_only_max_view_angle_deg=self.config.fusion.max_view_angle_deg,
                 min_views_all_unreliable=1,
                 min_confidence=self.config.fusion.scan_min_confidence,
                 weak_mean_score=0.0,

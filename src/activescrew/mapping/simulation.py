@@ -67,15 +67,16 @@ def screws_in_sight(
     cell: Any,
     min_visible_fraction: float = 0.3,
     standoff_m: float = 0.3,
-    tilts_deg: tuple[float, ...] = (30.0, 50.0),
+    tilts_deg: tuple[float, ...] = (30.0, 50.0, 66.0),
     azimuths: int = 8,
     screw_ids: list[int] | None = None,
 ) -> set[int]:
     """Truth screws some reachable, collision-free camera pose sees at least ``min_visible_fraction`` of.
 
     Probes look at each screw along its axis and tilted by ``tilts_deg`` at ``azimuths`` turns, from
-    ``standoff_m``; a screw no probe sees (under a busbar, a cover or a cable) cannot be mapped before
-    the part above it is removed. ``screw_ids`` limits the probes to those screws. The camera is
+    ``standoff_m`` (66 deg: the steepest views the map uses, ``FusionConfig.steep_only_max_view_angle_deg``);
+    a screw no probe sees (under a busbar, a cover or a cable) cannot be mapped before the part above it
+    is removed. ``screw_ids`` limits the probes to those screws. The camera is
     moved, so call it after the run.
     """
     seen: set[int] = set()
