@@ -5,15 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from activescrew.geometry.camera import Intrinsics
-from activescrew.geometry.transforms import look_along
 from activescrew.hardware.interfaces import CollisionError, MoveResult
 from activescrew.hardware.safety import SafetyLimits
-from activescrew.mapping.fusion import Observation
 from activescrew.mapping.plan import ScanPlan
 from activescrew.mapping.scan import MapConfig, PackMapper
 
 from .active_fakes import FakeArm
+from .test_mapping_fusion import obs
 
 POST_XY = np.array([0.05, 0.05])  # a vertical post the arm must keep 3 cm away from, base frame, m
 
@@ -76,15 +74,8 @@ def test_without_a_recorded_path_the_refusal_is_reported() -> None:
 def test_a_screw_seen_only_steeply_is_mapped_but_not_aligned_with() -> None:
     """Its aligned view would not see it: the part beside it that hid it from every other view is in the way."""
     mapper, _ = _mapper()
-    p, t = np.array([0.5, 0.0, 0.1]), np.radians(60.0)
-    T = look_along(np.array([np.sin(t), 0.0, np.cos(t)]), p, 0.4, np.array([0.0, 1.0, 0.0]))
-    mapper.observations.append(
-        Observation(
-            position_base_m=p, axis_base=np.array([0.0, 0.0, 1.0]), class_name="hex_nut", score=0.9,
-            view_id=0, T_base_camera=T, plane_inliers=300, box_xyxy=np.array([300.0, 220.0, 340.0, 250.0]),
-            intrinsics=Intrinsics.d435(640, 480),
-        )
-    )
+    p = np.array([0.5, 0.0, 0.1])
+    mapper.observations.append(obs(p, 0, cls="hex_nut", tilt=60.0))
     assert mapper._fuse(negative_evidence=False) == []  # while scanning: nothing to align with
     mapped = mapper._fuse()
     assert len(mapped) == 1 and mapped[0].needs_revisit

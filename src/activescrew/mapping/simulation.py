@@ -76,8 +76,8 @@ def screws_in_sight(
     Probes look at each screw along its axis and tilted by ``tilts_deg`` at ``azimuths`` turns, from
     ``standoff_m`` (66 deg: the steepest views the map uses, ``FusionConfig.steep_only_max_view_angle_deg``);
     a screw no probe sees (under a busbar, a cover or a cable) cannot be mapped before the part above it
-    is removed. ``screw_ids`` limits the probes to those screws. The camera is
-    moved, so call it after the run.
+    is removed. ``screw_ids`` limits the probes to those screws. The camera is moved, so call it after
+    the run.
     """
     seen: set[int] = set()
     for j in range(len(cell.screws)) if screw_ids is None else screw_ids:
