@@ -7,6 +7,7 @@ from activescrew.geometry.camera import Intrinsics
 from activescrew.geometry.transforms import look_along
 from activescrew.mapping.coverage import (
     CoverageConfig,
+    mark_detected,
     next_look_past_view,
     occluder_cloud,
     predicted_visible,
@@ -23,15 +24,15 @@ PLATE_Z, PLATE_HALF_X = 0.05, 0.03  # a busbar-like plate 5 cm above the surface
 STRIDE = 4
 
 
-def render_depth(T_base_camera: np.ndarray) -> np.ndarray:
-    """Ray-cast depth (camera z, m) of the surface z = 0 and the plate |x| < 3 cm at z = 5 cm."""
+def render_depth(T_base_camera: np.ndarray, plate_z: float = PLATE_Z) -> np.ndarray:
+    """Ray-cast depth (camera z, m) of the surface z = 0 and the plate |x| < 3 cm at z = plate_z (5 cm)."""
     v, u = np.mgrid[0 : K.height : STRIDE, 0 : K.width : STRIDE]
     rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, dtype=float)], axis=-1)
     R, o = T_base_camera[:3, :3], T_base_camera[:3, 3]
     d = rays @ R.T  # [h, w, 3] ray directions in the base frame, camera z = 1
     depth = np.zeros(u.shape)
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_plate = (PLATE_Z - o[2]) / d[..., 2]
+        t_plate = (plate_z - o[2]) / d[..., 2]
         x_plate = o[0] + t_plate * d[..., 0]
         t_ground = -o[2] / d[..., 2]
     on_plate = (t_plate > 0) & (np.abs(x_plate) < PLATE_HALF_X)
@@ -39,8 +40,8 @@ def render_depth(T_base_camera: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0)
 
 
-def capture(view_id: int, T: np.ndarray) -> ViewRecord:
-    return ViewRecord(view_id, T, K, render_depth(T), STRIDE)
+def capture(view_id: int, T: np.ndarray, plate_z: float = PLATE_Z) -> ViewRecord:
+    return ViewRecord(view_id, T, K, render_depth(T, plate_z), STRIDE)
 
 
 def under_plate(samples) -> np.ndarray:
@@ -63,6 +64,24 @@ def test_a_view_from_above_leaves_the_surface_under_the_plate_hidden():
     assert s.hidden[under].all()
     assert s.observed[np.abs(s.points_m[:, 0]) > PLATE_HALF_X + 0.01].all()
     assert not s.hidden[~under & (np.abs(s.points_m[:, 0]) > PLATE_HALF_X + 0.01)].any()
+
+
+def test_a_busbar_a_centimetre_above_the_cover_hides_it_but_a_detected_screw_does_not():
+    """A busbar stands 8-11 mm above a module cover; the tallest fastener head 13 mm above its surface."""
+    view = capture(0, look_along(UP, np.zeros(3), 0.40), plate_z=0.010)
+    s = sample_surfaces([SURFACE], 0.01)
+    update_coverage(s, [view], CoverageConfig())
+    under = under_plate(s)
+    assert s.hidden[under].all()
+    old = sample_surfaces([SURFACE], 0.01)
+    update_coverage(old, [view], CoverageConfig(occlusion_tolerance_m=0.012))  # the tolerance until this version
+    assert not old.hidden[under].any()
+    # the samples around a detection count as observed: its head is what stood in front of them
+    screw = np.array([0.0, 0.0, 0.004])
+    mark_detected(s, screw[None], CoverageConfig().detected_radius_m)
+    near = np.linalg.norm(s.points_m - screw, axis=1) < CoverageConfig().detected_radius_m
+    assert near.any() and s.observed[near].all() and not s.hidden[near].any()
+    assert s.hidden[under & ~near].all()
 
 
 def test_predicted_visibility_sees_past_the_plate_only_from_the_side():

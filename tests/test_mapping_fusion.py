@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from activescrew.geometry.camera import Intrinsics
-from activescrew.geometry.transforms import look_along
+from activescrew.geometry.transforms import invert, look_along, transform_points
 from activescrew.mapping.fusion import FusedScrew, FusionConfig, Observation, ViewRecord, drop_close_duplicates, fuse
 
 K = Intrinsics.d435(640, 480)
@@ -200,6 +200,19 @@ def test_views_that_should_have_seen_a_detection_lower_its_confidence():
     assert len(fuse([ghost], views=occluded)) == 1  # something was in front of it: no evidence against it
 
 
+def test_a_bar_a_few_millimetres_above_the_head_is_no_evidence_against_it():
+    """A busbar 8-11 mm above a module cover hides the cover screws under it from above."""
+    p = np.array([0.5, 0.0, 0.1])
+    ghost = obs(p, 0, tilt=10)
+    views = []
+    for v in (1, 2, 3, 4, 5):
+        T = camera_over(p, 4 * v)
+        z = float(transform_points(invert(T), p)[2])
+        views.append(ViewRecord(v, T, K, np.full((480, 640), z - 0.007, np.float32)))  # the bar, 7 mm nearer
+    assert len(fuse([ghost], views=views)) == 1
+    assert fuse([ghost], FusionConfig(miss_occlusion_m=0.010), views=views) == []  # the tolerance until this version
+
+
 def test_a_neighbours_detection_does_not_excuse_a_miss():
     p = np.array([0.5, 0.0, 0.1])
     views = [ViewRecord(v, camera_over(p, 4 * v), K, np.full((480, 640), 0.3, np.float32)) for v in (1, 2, 3, 4, 5)]
@@ -296,6 +309,22 @@ def test_a_screw_seen_only_steeply_is_mapped_from_those_views_alone():
     # turned off, or steeper than the limit: only the other screw
     assert len(fuse([steep, obs(q, 1)], FusionConfig(steep_only_max_view_angle_deg=cfg.max_view_angle_deg))) == 1
     assert len(fuse([obs(p, 0, tilt=75), obs(q, 1)])) == 1
+
+
+def test_a_head_cut_off_from_above_and_whole_from_the_side_is_mapped_from_the_side():
+    """Under a busbar's edge: the views from above see part of the head (unreliable boxes, too few to
+    map), a steep view beside the bar sees all of it."""
+    p = np.array([0.5, 0.0, 0.1])
+    from_above = [unreliable(p + [0.004, 0.0, 0.0], 0, 0.0), unreliable(p + [0.004, 0.0, 0.0], 1, 20.0)]
+    assert fuse(from_above) == []
+    side = obs(p, 2, tilt=60, offset=(0.001, 0.0, 0.0))
+    screws = fuse([*from_above, side])
+    assert len(screws) == 1 and screws[0].needs_revisit
+    assert np.linalg.norm(screws[0].position_base_m - p) < 0.002  # the reliable side view decides
+    # a side view as unreliable as the others adds nothing
+    assert fuse([*from_above, unreliable(p, 2, 60.0)]) == []
+    # and one reliable view from above maps it the ordinary way, without the side view's help
+    assert len(fuse([from_above[0], obs(p, 1, tilt=20.0), side])) == 1
 
 
 def test_a_steep_sighting_of_a_mapped_screw_adds_no_second_entry():

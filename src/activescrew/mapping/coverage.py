@@ -33,12 +33,18 @@ class CoverageConfig:
     """Where the surfaces count as observed, and how look-past views are chosen."""
 
     spacing_m: float = 0.01  # grid spacing of the surface samples, m
-    occlusion_tolerance_m: float = 0.012  # depth this much nearer than the surface = something in front, m
-    max_view_angle_deg: float = 60.0  # a capture sees a sample only this close to its normal, deg
+    # depth this much nearer than the surface = something in front: below a busbar's 8-11 mm above a
+    # module cover, above a cover screw's head (up to 6 mm with its washer; taller heads are detected and
+    # detected_radius_m covers them; 12 mm until this version, which took busbars for the cover), m
+    occlusion_tolerance_m: float = 0.006
+    # a capture sees a sample only this close to its normal: fusion maps heads seen well only this
+    # steeply (FusionConfig.steep_only_max_view_angle_deg; 60 until this version), deg
+    max_view_angle_deg: float = 66.0
     image_margin: float = 0.03  # ...and this far (image fraction) inside the image
-    # look-past views: angles off the surface normal; 60 since fusion maps screws seen only steeply
-    # (FusionConfig.steep_only_max_view_angle_deg), deg
-    tilts_deg: tuple[float, ...] = (25.0, 40.0, 50.0, 60.0)
+    detected_radius_m: float = 0.012  # samples this close to a detection count as observed (0 = off), m
+    # look-past views: angles off the surface normal; the steepest just inside
+    # FusionConfig.steep_only_max_view_angle_deg (66; 25-60 until this version), deg
+    tilts_deg: tuple[float, ...] = (25.0, 40.0, 50.0, 60.0, 65.0)
     azimuths: int = 8  # ...at this many directions around it
     standoff_m: float = 0.38  # ...at this distance from the hidden region's centre, m
     min_gain_samples: int = 6  # a look-past view must newly see this many hidden samples (~cm^2 at 1 cm)
@@ -126,6 +132,17 @@ def update_coverage(samples: SurfaceSamples, views: Sequence[ViewRecord], cfg: C
         idx = np.flatnonzero(ok)
         samples.observed[idx[valid & ~nearer]] = True
         samples.occluded[idx[nearer]] = True
+
+
+def mark_detected(samples: SurfaceSamples, positions_m: FloatArray, radius_m: float) -> None:
+    """Mark samples within ``radius_m`` of a detected fastener (reference frame, m) observed, in place:
+    the fastener itself stands above the surface and reads as something in front of it."""
+    if radius_m <= 0 or not len(positions_m) or not len(samples.points_m):
+        return
+    p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+    for chunk in np.array_split(np.arange(len(p)), max(1, len(p) // 256)):
+        d = np.linalg.norm(samples.points_m[:, None, :] - p[None, chunk, :], axis=2)  # [N, c]
+        samples.observed |= (d < radius_m).any(axis=1)
 
 
 def occluder_cloud(views: Sequence[ViewRecord], voxel_m: float) -> FloatArray:

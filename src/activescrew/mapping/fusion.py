@@ -36,9 +36,9 @@ class FusionConfig:
     truncated_factor: float = 10.0  # sigma multiplier for boxes cut by the image border
     size_power: float = 4.0  # weight x (box size / the screw's largest box)^power: hiding shrinks boxes
     max_view_angle_deg: float = 52.0  # detections seen more obliquely are not fused (box centre off), deg
-    # ...except that a screw detected only from views up to this angle (beside a busbar's edge, where no
-    # other view sees it) is mapped from those alone, when no mapped screw lies within associate_radius_m;
-    # max_view_angle_deg turns it off (chosen on packs 11000-11039), deg
+    # ...except that a screw detected well only from views up to this angle (beside or under a busbar's
+    # edge: the other views see nothing, or only part of the head) is mapped with them, when no mapped
+    # screw lies within associate_radius_m; max_view_angle_deg turns it off (chosen on packs 11000-11039), deg
     steep_only_max_view_angle_deg: float = 66.0
     aligned_angle_deg: float = 3.0  # a view this close to the screw's axis counts as aligned, deg
     min_confidence: float = 0.5  # final-map screws below this confidence are dropped (chosen on packs 11000-11007)
@@ -55,7 +55,9 @@ class FusionConfig:
     weak_max_sigma_m: float = 0.001
     miss_margin: float = 0.05  # a view "should have seen" a screw this far (image fraction) inside, -
     miss_max_angle_deg: float = 50.0  # ...from at most this angle off its axis, deg
-    miss_occlusion_m: float = 0.010  # ...and measured depth no nearer than this in front of it, m
+    # ...and measured depth no nearer than this in front of it: a busbar 8-11 mm above a module cover
+    # hides the cover screws under it (10 mm until this version; chosen on packs 11000-11039), m
+    miss_occlusion_m: float = 0.005
     # ...and the view has no detection at all this close to it: above the association radius, below the
     # closest two screws of a pack (21 mm), so a neighbour's detection excuses no miss (chosen on packs
     # 11000-11039: 3 of 14 wrong entries went at 8-20 mm, none of 2 587 matched screws; 25 mm before), m
@@ -356,8 +358,8 @@ def fuse(
     """Unique screws from all observations; ``views`` adds negative evidence to the confidence.
 
     Observations up to ``max_view_angle_deg`` are fused; then screws that only steeper observations (up
-    to ``steep_only_max_view_angle_deg``) saw are added where no fused screw lies within the association
-    radius.
+    to ``steep_only_max_view_angle_deg``) saw whole (the others' boxes, if any, all unreliable) are added
+    where no fused screw lies within the association radius.
     """
     cfg = config or FusionConfig()
     screws = _fuse_up_to(observations, cfg, views)
@@ -367,9 +369,17 @@ def fuse(
     return screws + [
         s
         for s in _fuse_up_to(observations, steep_cfg, views)
-        if all(o.view_angle_deg > cfg.max_view_angle_deg for o in s.observations)
+        if _seen_well_only_steeply(s, cfg.max_view_angle_deg)
         and all(float(np.linalg.norm(s.position_base_m - k.position_base_m)) > cfg.associate_radius_m for k in screws)
     ]
+
+
+def _seen_well_only_steeply(screw: FusedScrew, max_view_angle_deg: float) -> bool:
+    """Every box of ``screw`` within ``max_view_angle_deg`` is unreliable and some steeper one is not:
+    a head under a busbar's edge, cut off in the views from above, whole from the side."""
+    return all(o.truncated for o in screw.observations if o.view_angle_deg <= max_view_angle_deg) and any(
+        not o.truncated for o in screw.observations if o.view_angle_deg > max_view_angle_deg
+    )
 
 
 def _fuse_up_to(

@@ -39,7 +39,14 @@ from activescrew.geometry.transforms import (
 )
 from activescrew.hardware.interfaces import Arm, ArmError, Camera, FrameError, MoveResult, RGBDFrame
 from activescrew.hardware.safety import SafetyLimits, UnsafeMotion, check_standoff
-from activescrew.mapping.coverage import CoverageConfig, next_look_past_view, sample_surfaces, update_coverage
+from activescrew.mapping.coverage import (
+    CoverageConfig,
+    SurfaceSamples,
+    mark_detected,
+    next_look_past_view,
+    sample_surfaces,
+    update_coverage,
+)
 from activescrew.mapping.fusion import FusedScrew, FusionConfig, Observation, ViewRecord, fuse
 from activescrew.mapping.order import cost_matrix, path_cost, plan_order
 from activescrew.mapping.plan import Reachable, ScanConfig, ScanPlan, ik_reachability, lowest_z_m
@@ -357,6 +364,7 @@ class PackMapper:
         t0 = time.perf_counter()
         samples = sample_surfaces(self.plan.tiles, cfg.coverage.spacing_m)
         update_coverage(samples, self.view_records, cfg.coverage)
+        self._mark_detected(samples)
         done = len(self.view_records)
         floor_z = lowest_z_m(self.plan.tiles) + cfg.scan.min_camera_height_m
         intrinsics = self.view_records[0].intrinsics
@@ -390,9 +398,14 @@ class PackMapper:
             self._align_pending(view_id)
             t0 = time.perf_counter()
             update_coverage(samples, self.view_records[done:], cfg.coverage)
+            self._mark_detected(samples)
             done = len(self.view_records)
             self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
         return taken
+
+    def _mark_detected(self, samples: SurfaceSamples) -> None:
+        positions = np.array([o.position_base_m for o in self.observations]).reshape(-1, 3)
+        mark_detected(samples, positions, self.config.coverage.detected_radius_m)
 
     def _go_to_base(self, index: int) -> bool:
         if self.change_base is None or not self.change_base(index, self.plan.base_positions[index]):
