@@ -133,3 +133,5 @@ def test_no_look_past_view_when_none_is_reachable_or_nothing_is_hidden():
 def test_bad_coverage_config_is_refused():
     with pytest.raises(ValueError, match="spacing_m"):
         CoverageConfig(spacing_m=0.0)
+    with pytest.raises(ValueError, match="detected_radius_m"):
+        CoverageConfig(detected_radius_m=-0.01)

@@ -185,32 +185,31 @@ def test_oblique_box_centre_error_folds_into_the_aligned_screw():
     assert screws[0].views == 3
 
 
-def test_views_that_should_have_seen_a_detection_lower_its_confidence():
-    p = np.array([0.5, 0.0, 0.1])
-    ghost = obs(p, 0, tilt=10)
+def views_measuring(p, nearer_m):
+    """Five views from above of point p whose depth everywhere reads ``nearer_m`` (m) in front of p."""
     views = []
     for v in (1, 2, 3, 4, 5):
         T = camera_over(p, 4 * v)
-        depth = np.full((480, 640), 0.3, np.float32)  # the surface is where the screw would be
-        views.append(ViewRecord(v, T, K, depth))
-    assert len(fuse([ghost], views=views)) == 0
-    occluded = [
-        ViewRecord(v.view_id, v.T_base_camera, K, np.full((480, 640), 0.2, np.float32)) for v in views
-    ]
-    assert len(fuse([ghost], views=occluded)) == 1  # something was in front of it: no evidence against it
+        z = float(transform_points(invert(T), p)[2])
+        views.append(ViewRecord(v, T, K, np.full((480, 640), z - nearer_m, np.float32)))
+    return views
+
+
+def test_views_that_should_have_seen_a_detection_lower_its_confidence():
+    p = np.array([0.5, 0.0, 0.1])
+    ghost = obs(p, 0, tilt=10)
+    assert len(fuse([ghost], views=views_measuring(p, 0.0))) == 0  # the surface is where the screw would be
+    # something was in front of it: no evidence against it
+    assert len(fuse([ghost], views=views_measuring(p, 0.1))) == 1
 
 
 def test_a_bar_a_few_millimetres_above_the_head_is_no_evidence_against_it():
     """A busbar 8-11 mm above a module cover hides the cover screws under it from above."""
     p = np.array([0.5, 0.0, 0.1])
     ghost = obs(p, 0, tilt=10)
-    views = []
-    for v in (1, 2, 3, 4, 5):
-        T = camera_over(p, 4 * v)
-        z = float(transform_points(invert(T), p)[2])
-        views.append(ViewRecord(v, T, K, np.full((480, 640), z - 0.007, np.float32)))  # the bar, 7 mm nearer
-    assert len(fuse([ghost], views=views)) == 1
-    assert fuse([ghost], FusionConfig(miss_occlusion_m=0.010), views=views) == []  # the tolerance until this version
+    bar = views_measuring(p, 0.007)
+    assert len(fuse([ghost], views=bar)) == 1
+    assert fuse([ghost], FusionConfig(miss_occlusion_m=0.010), views=bar) == []  # the tolerance until this version
 
 
 def test_a_neighbours_detection_does_not_excuse_a_miss():

@@ -56,6 +56,11 @@ class CoverageConfig:
     def __post_init__(self) -> None:
         if self.spacing_m <= 0 or self.standoff_m <= 0 or self.zbuffer_cell_px < 1 or self.cloud_voxel_m <= 0:
             raise ValueError("CoverageConfig: spacing_m, standoff_m, zbuffer_cell_px and cloud_voxel_m must be > 0")
+        if self.occlusion_tolerance_m < 0 or self.detected_radius_m < 0:
+            raise ValueError(
+                "CoverageConfig: occlusion_tolerance_m and detected_radius_m must be >= 0, got "
+                f"{self.occlusion_tolerance_m} and {self.detected_radius_m}"
+            )
 
 
 @dataclass
