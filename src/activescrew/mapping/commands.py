@@ -34,7 +34,7 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-revisit", action="store_true", help="do not revisit screws seen only obliquely")
     parser.add_argument("--look-past-views", type=int, default=0, metavar="N",
                         help="after the scan, at most N views past cables and busbars at surface parts no view "
-                             "has seen (default 0 = off; docs/mapping-history.md has what it gained and cost)")
+                             "has seen (default 0 = off; docs/mapping.md has what it gains and costs)")
     parser.add_argument("--json", dest="json_out", help="write map.json here")
     parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder")
 

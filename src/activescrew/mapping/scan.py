@@ -364,7 +364,7 @@ class PackMapper:
         t0 = time.perf_counter()
         samples = sample_surfaces(self.plan.tiles, cfg.coverage.spacing_m)
         update_coverage(samples, self.view_records, cfg.coverage)
-        self._mark_detected(samples)
+        marked = self._mark_detected(samples, 0)
         done = len(self.view_records)
         floor_z = lowest_z_m(self.plan.tiles) + cfg.scan.min_camera_height_m
         intrinsics = self.view_records[0].intrinsics
@@ -398,14 +398,16 @@ class PackMapper:
             self._align_pending(view_id)
             t0 = time.perf_counter()
             update_coverage(samples, self.view_records[done:], cfg.coverage)
-            self._mark_detected(samples)
+            marked = self._mark_detected(samples, marked)
             done = len(self.view_records)
             self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
         return taken
 
-    def _mark_detected(self, samples: SurfaceSamples) -> None:
-        positions = np.array([o.position_base_m for o in self.observations]).reshape(-1, 3)
+    def _mark_detected(self, samples: SurfaceSamples, first: int) -> int:
+        """Mark the surroundings of observations ``first`` onwards observed; returns how many there are."""
+        positions = np.array([o.position_base_m for o in self.observations[first:]]).reshape(-1, 3)
         mark_detected(samples, positions, self.config.coverage.detected_radius_m)
+        return len(self.observations)
 
     def _go_to_base(self, index: int) -> bool:
         if self.change_base is None or not self.change_base(index, self.plan.base_positions[index]):
