@@ -30,6 +30,14 @@ Stage 4 (the shipped checkpoint), stage 2's best fine-tuned for 6 more epochs (3
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed --data data/sim-mixed-2k \
         --init runs/ft640-mixed/best --out runs/ft640-mixed2k --epochs 6 --no-aug-epochs 3 --threads 2
 
+Stage 5 (tried, not shipped), stage 4 fine-tuned the same way on 2 400 new views with steeper side
+views (30 % top, the rest 30-68 deg off the normal):
+
+    .venv/bin/activescrew sim dataset --out data/sim-steep-2400 --images 2400 --seed 500 --views mixed \
+        --top-fraction 0.3 --oblique-deg 30 68
+    .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed --data data/sim-steep-2400 \
+        --init runs/ft640-mixed2k/best --out runs/ft640-steep --epochs 6 --no-aug-epochs 3 --threads 2
+
 The recipe is the paper's (§3.2.2) through `activescrew train`, with the official YOLOX-nano
 augmentation (Mosaic scale 0.5-1.5, no MixUp) instead of the large models' (scale 0.1-2.0, MixUp):
 the screws in 640x480 views are 8-30 px, and a mosaic tile at scale 0.1 shrinks them below one

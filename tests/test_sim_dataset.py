@@ -118,6 +118,33 @@ def test_top_views_are_aligned_and_deterministic(tmp_path: Path) -> None:
         assert max(float(-z @ a) for a in axes) > np.cos(np.radians(6.5))
 
 
+def test_oblique_range_and_top_fraction(tmp_path: Path) -> None:
+    cfg = DatasetConfig(images=3, seed=4, views="mixed", top_fraction=0.0, oblique_deg=(60.0, 66.0),
+                        width=320, height=240, shadows=False)
+    write_dataset(tmp_path, cfg)
+    cams = json.loads((tmp_path / "cameras.json").read_text())
+    coco = json.loads((tmp_path / "annotations.json").read_text())
+    assert [f["view"] for f in cams["frames"]] == ["oblique"] * 3  # no top views at a top fraction of 0
+    for image_id, frame in enumerate(cams["frames"], start=1):
+        T = np.array(frame["T_base_camera"])
+        z, origin = T[:3, 2], T[:3, 3]
+        anns = [a for a in coco["annotations"] if a["image_id"] == image_id]
+        # the view is aimed at one screw's top centre: the annotation nearest the optical axis
+        offsets = [np.array(a["position_base_m"]) - origin for a in anns]
+        off_axis = [float(np.linalg.norm(v - (v @ z) * z)) for v in offsets]
+        aimed = anns[int(np.argmin(off_axis))]
+        assert min(off_axis) < 0.02
+        angle = np.degrees(np.arccos(float(-z @ np.array(aimed["axis_base"]))))
+        assert 59.0 < angle < 67.0
+
+
+@pytest.mark.parametrize("field, value", [("oblique_deg", (50.0, 40.0)), ("oblique_deg", (10.0, 90.0)),
+                                          ("top_fraction", 1.5)])
+def test_bad_view_settings_are_refused(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        DatasetConfig(**{field: value})  # type: ignore[arg-type]
+
+
 def test_preview_montage(tmp_path: Path) -> None:
     from activescrew.sim.config import RenderConfig, SimConfig
     from activescrew.sim.preview import write_montage

@@ -13,7 +13,12 @@ def configure_sim(parser: argparse.ArgumentParser) -> None:
     ds.add_argument("--images", type=int, default=100, help="number of images (default 100)")
     ds.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     ds.add_argument("--views", choices=["top", "oblique", "mixed"], default="mixed",
-                    help="top = aligned views (the paper's bias), oblique = 25-65 deg off the normal")
+                    help="top = aligned views (the paper's bias), oblique = --oblique-deg off the normal, "
+                         "mixed = both (default)")
+    ds.add_argument("--oblique-deg", type=float, nargs=2, default=(25.0, 65.0), metavar=("LOW", "HIGH"),
+                    help="range oblique views are drawn from, deg off the screw's normal (default 25 65)")
+    ds.add_argument("--top-fraction", type=float, default=0.5,
+                    help="share of top views with --views mixed (default 0.5)")
     ds.add_argument("--img-size", default="640x480", help="WIDTHxHEIGHT, 4:3 or 16:9 (default 640x480)")
     ds.add_argument("--images-per-pack", type=int, default=25, help="images before a new pack (default 25)")
     ds.add_argument("--crowd-below", type=float, default=0.3,
@@ -33,11 +38,16 @@ def run_sim(args: argparse.Namespace) -> int:
 
         from activescrew.sim.dataset import DatasetConfig, with_size, write_dataset
 
-        cfg = with_size(
-            DatasetConfig(images=args.images, seed=args.seed, views=args.views, images_per_pack=args.images_per_pack,
-                          visible_fraction_threshold=args.crowd_below, shadows=not args.no_shadows),
-            args.img_size,
-        )
+        try:
+            cfg = with_size(
+                DatasetConfig(images=args.images, seed=args.seed, views=args.views,
+                              images_per_pack=args.images_per_pack,
+                              oblique_deg=(args.oblique_deg[0], args.oblique_deg[1]), top_fraction=args.top_fraction,
+                              visible_fraction_threshold=args.crowd_below, shadows=not args.no_shadows),
+                args.img_size,
+            )
+        except ValueError as exc:
+            raise SystemExit(f"activescrew sim dataset: {exc}") from None
         with tqdm(total=cfg.images, unit="img", desc="sim dataset") as bar:
             summary = write_dataset(args.out, cfg, progress=bar.update)
         print(f"wrote {summary['images']} images, {summary['annotations']} boxes "

@@ -36,7 +36,9 @@ class DatasetConfig:
 
     images: int = 100  # number of images
     seed: int = 0  # seeds packs, views, lighting and sensor noise
-    views: str = "mixed"  # "top" (aligned, the paper's bias), "oblique" (25-65 deg) or "mixed" (half each)
+    views: str = "mixed"  # "top" (aligned, the paper's bias), "oblique" (``oblique_deg``) or "mixed" (both)
+    oblique_deg: tuple[float, float] = (25.0, 65.0)  # oblique views are drawn uniformly this far off the normal, deg
+    top_fraction: float = 0.5  # share of top views in "mixed"
     width: int = 640  # image width, px
     height: int = 480  # image height, px
     images_per_pack: int = 25  # a new pack is generated after this many images
@@ -51,6 +53,11 @@ class DatasetConfig:
             raise ValueError(f"DatasetConfig.images must be >= 1, got {self.images}")
         if self.images_per_pack < 1:
             raise ValueError(f"DatasetConfig.images_per_pack must be >= 1, got {self.images_per_pack}")
+        lo, hi = self.oblique_deg
+        if not 0.0 <= lo <= hi < 90.0:
+            raise ValueError(f"DatasetConfig.oblique_deg must satisfy 0 <= low <= high < 90, got {self.oblique_deg}")
+        if not 0.0 <= self.top_fraction <= 1.0:
+            raise ValueError(f"DatasetConfig.top_fraction must be in [0, 1], got {self.top_fraction}")
 
 
 def _voc_xml(file_name: str, width: int, height: int, objects: list[tuple[ScrewTruth, bool]]) -> ET.ElementTree:
@@ -112,8 +119,8 @@ def write_dataset(out: str | Path, cfg: DatasetConfig,
                     cell.close()
                 cell = SimCell(int(rng.integers(0, 2**31 - 1)), sim_cfg)
             assert cell is not None
-            view = cfg.views if cfg.views != "mixed" else ("top" if rng.random() < 0.5 else "oblique")
-            T = _sample_view(cell, view, rng)
+            view = cfg.views if cfg.views != "mixed" else ("top" if rng.random() < cfg.top_fraction else "oblique")
+            T = _sample_view(cell, view, rng, cfg.oblique_deg)
             cell.randomize_lighting(rng)
             frame = cell.capture()
             truth = cell.ground_truth()
@@ -159,7 +166,8 @@ def write_dataset(out: str | Path, cfg: DatasetConfig,
     intr = cell.intrinsics if cell is not None else None
     assert intr is not None
     coco = {
-        "info": {"description": "activescrew synthetic battery-pack screws", "seed": cfg.seed, "views": cfg.views},
+        "info": {"description": "activescrew synthetic battery-pack screws", "seed": cfg.seed, "views": cfg.views,
+                 "oblique_deg": list(cfg.oblique_deg), "top_fraction": cfg.top_fraction},
         "images": images,
         "annotations": annotations,
         "categories": COCO_CATEGORIES,
@@ -170,7 +178,8 @@ def write_dataset(out: str | Path, cfg: DatasetConfig,
     return {"images": len(images), "annotations": len(annotations), "crowd": n_crowd, "out": str(out)}
 
 
-def _sample_view(cell: SimCell, view: str, rng: np.random.Generator) -> np.ndarray:
+def _sample_view(cell: SimCell, view: str, rng: np.random.Generator,
+                 oblique_deg: tuple[float, float] = (25.0, 65.0)) -> np.ndarray:
     """Teleport the camera to a fresh view; top views favour horizontal surfaces (the paper's bias)."""
     specs = cell.pack.screws
     kinds = {s.name: s.kind for s in cell.pack.surfaces}
@@ -180,7 +189,8 @@ def _sample_view(cell: SimCell, view: str, rng: np.random.Generator) -> np.ndarr
     for _ in range(30):
         sid = int(rng.choice(len(specs), p=weights))
         try:
-            T = cell.top_view_pose(sid, rng, tries=30) if view == "top" else cell.oblique_start_pose(sid, rng, tries=30)
+            T = cell.top_view_pose(sid, rng, tries=30) if view == "top" else cell.oblique_start_pose(
+                sid, rng, angle_range_deg=oblique_deg, tries=30)
             cell.teleport_camera(T)
             return T
         except (UnreachablePose, CollisionError):
