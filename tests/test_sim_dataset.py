@@ -154,3 +154,9 @@ def test_preview_montage(tmp_path: Path) -> None:
     img = cv2.imread(str(path))
     assert img.shape == (120, 320, 3)
     assert img.std() > 10  # a rendered scene, not a blank canvas
+
+
+def test_cli_refuses_a_reversed_oblique_range(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="oblique_deg"):
+        main(["sim", "dataset", "--out", str(tmp_path / "ds"), "--images", "1", "--oblique-deg", "70", "60"])
+    assert not (tmp_path / "ds").exists()  # refused before anything is written
