@@ -6,7 +6,14 @@ import pytest
 from activescrew.geometry.camera import Intrinsics
 from activescrew.geometry.transforms import invert
 from activescrew.hardware.safety import SafetyLimits
-from activescrew.mapping.plan import ScanConfig, ik_reachability, patches_from_box, plan_scan
+from activescrew.mapping.plan import (
+    ScanConfig,
+    ik_reachability,
+    patches_from_box,
+    plan_scan,
+    straight_path_reachability,
+)
+from activescrew.sim import ur10e
 from activescrew.sim.config import default_T_flange_camera
 
 K = Intrinsics.d435(640, 480)
@@ -73,3 +80,38 @@ def test_the_near_side_in_front_of_the_robot_needs_views_turned_sideways():
     near = [v for v in turned.viewpoints if any(t.startswith("side_-x") for t in v.tiles)]
     # some view of it looks along +x and sideways (optical axis with a y component)
     assert any(v.T_ref_camera[0, 2] > 0.3 and abs(v.T_ref_camera[1, 2]) > 0.2 for v in near)
+
+
+def _start_pose() -> tuple[np.ndarray, np.ndarray]:
+    """The simulated cell's start: camera 0.51 m up, looking down; its TCP pose and joints."""
+    T_camera = np.diag([-1.0, 1.0, -1.0, 1.0])
+    T_camera[:3, 3] = [0.56, -0.09, 0.51]
+    T_tcp = T_camera @ invert(default_T_flange_camera())
+    return T_tcp, ur10e.inverse(T_tcp)[0]
+
+
+def test_side_views_are_reachable_by_a_straight_move_from_the_start_pose():
+    # a side view near the robot's base can have an IK solution while the straight way there, which
+    # the run takes from the start pose, crosses the base's blind cylinder
+    T_tcp, q = _start_pose()
+    from_start = straight_path_reachability(T_tcp, default_T_flange_camera(), q, SafetyLimits())
+    patches = [p for p in patches_from_box([0.36, -0.3, 0.0], [0.8, 0.3, 0.15]) if p.name != "side_+x"]
+    plain = plan_scan(patches, K, REACH, start_position_m=T_tcp[:3, 3])
+    assert any(v.kind == "tilted" and not from_start(v.T_ref_camera) for v in plain.viewpoints)
+    checked = plan_scan(patches, K, REACH, start_position_m=T_tcp[:3, 3], from_start=from_start)
+    assert not checked.uncovered, checked.message
+    sides = [v for v in checked.viewpoints if v.kind == "tilted"]
+    assert sides and all(REACH(v.T_ref_camera) and from_start(v.T_ref_camera) for v in sides)
+
+
+def test_the_straight_path_check_takes_nearby_poses_and_refuses_one_out_of_reach():
+    T_tcp, q = _start_pose()
+    from_start = straight_path_reachability(T_tcp, default_T_flange_camera(), q, SafetyLimits())
+    T_here = T_tcp @ default_T_flange_camera()
+    assert from_start(T_here)
+    lower = T_here.copy()
+    lower[2, 3] -= 0.1
+    assert from_start(lower)
+    beyond = T_here.copy()
+    beyond[0, 3] += 1.2  # past the 1.3 m reach on the way
+    assert not from_start(beyond)

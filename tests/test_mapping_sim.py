@@ -103,6 +103,28 @@ def test_screws_under_a_busbar_are_out_of_sight_and_scored_apart():
     assert score["in_sight_screws"] == len(truth) - 2 and score["precision"] == 1.0
 
 
+def test_the_plans_side_views_are_reached_from_the_start_pose():
+    from activescrew.geometry.transforms import invert
+    from activescrew.mapping.simulation import plan_for_cell
+    from activescrew.sim import SimCell
+
+    # pack 11013's near side faces the robot's base: the first side view chosen before this check had
+    # an IK solution, but the straight way to it from the start pose had none, and its screws went unseen
+    with SimCell(11013) as cell:
+        plan = plan_for_cell(cell)
+        assert not plan.uncovered
+        sides = [v for v in plan.viewpoints if v.kind == "tilted"]
+        assert any("side_near" in v.tiles for v in sides)
+        q_start = cell.arm.joint_positions()
+        for v in sides:
+            cell.arm.set_joints(q_start)
+            target = v.T_ref_camera @ invert(cell.arm.T_tcp_camera)
+            for _ in range(400):
+                if not cell.arm.move_to(target).clamped:
+                    break
+            assert np.allclose(cell.arm.tcp_pose(), target, atol=1e-5)
+
+
 class _PrintedHexDetector:
     """The truth double plus a false box on a flat spot of a module cover (a printed hexagon)."""
 

@@ -210,7 +210,7 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
     from activescrew.hardware.realsense import RealSenseCamera, RealSenseConfig
     from activescrew.hardware.safety import SafetyLimits
     from activescrew.hardware.ur import URArm, URConfig
-    from activescrew.mapping.plan import ik_reachability, patches_from_box, plan_scan
+    from activescrew.mapping.plan import ik_reachability, patches_from_box, plan_scan, straight_path_reachability
     from activescrew.mapping.scan import PackMapper
 
     limits = SafetyLimits.from_file(args.limits) if args.limits else SafetyLimits()
@@ -234,6 +234,7 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
             config.scan,
             base_positions="auto" if args.base_positions == "auto" else None,
             start_position_m=arm.camera_pose()[:3, 3],
+            from_start=straight_path_reachability(arm.tcp_pose(), arm.T_tcp_camera, arm.joint_positions(), limits),
         )
         print(plan.message)
         if plan.uncovered:

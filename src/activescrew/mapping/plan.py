@@ -27,7 +27,7 @@ from activescrew.geometry.transforms import (
     make_transform,
     transform_points,
 )
-from activescrew.hardware.safety import SafetyLimits, UnsafeMotion
+from activescrew.hardware.safety import SafetyLimits, UnsafeMotion, plan_steps
 
 FloatArray = NDArray[np.float64]
 
@@ -194,6 +194,37 @@ def ik_reachability(T_tcp_camera: ArrayLike, limits: SafetyLimits | None = None)
     return reachable
 
 
+def straight_path_reachability(
+    T_start_tcp: ArrayLike,
+    T_tcp_camera: ArrayLike,
+    q_start: ArrayLike,
+    limits: SafetyLimits | None = None,
+) -> Reachable:
+    """True for camera poses (base frame) that one straight TCP move from ``T_start_tcp`` (base frame,
+    joints ``q_start``, rad) can take, as both adapters check before they move: every capped waypoint
+    (``plan_steps`` under ``limits``) has a UR10e IK solution.
+
+    An IK solution at the target alone does not say this: a side view near the robot's base can
+    have one while the way there crosses the base's blind cylinder. Singularities on the way (the
+    adapters' second check, a hundred IK solutions per move) are left to the run, which tries other
+    rolls when a move is refused."""
+    from activescrew.sim import ur10e  # pure numpy kinematics, shared with the hardware adapter
+
+    T_start = np.asarray(T_start_tcp, dtype=float)
+    T_camera_tcp = invert(np.asarray(T_tcp_camera, dtype=float))
+    q0 = np.asarray(q_start, dtype=float).reshape(6)
+    lim = limits or SafetyLimits()
+
+    def reachable(T_base_camera: FloatArray) -> bool:
+        try:
+            steps = plan_steps(T_start, T_base_camera @ T_camera_tcp, lim)
+        except UnsafeMotion:
+            return False
+        return all(ur10e.inverse(w, q0) for w in steps)
+
+    return reachable
+
+
 def _sees(T_ref_camera: FloatArray, tile: SurfacePatch, k: Intrinsics, cfg: ScanConfig) -> bool:
     if math.degrees(angle_between(T_ref_camera[:3, 2], -tile.normal)) > cfg.max_view_angle_deg:
         return False
@@ -308,6 +339,31 @@ def _second_looks(
     return out
 
 
+def _side_view_from_start(
+    option: tuple[FloatArray, str, int, set[int]],
+    bases: Sequence[FloatArray],
+    tiles: list[SurfacePatch],
+    intrinsics: Intrinsics,
+    cfg: ScanConfig,
+    reachable: Reachable,
+    from_start: Reachable,
+) -> tuple[FloatArray, str, int, set[int]] | None:
+    """``option`` when the start pose reaches it by a straight move; else the first other roll of it
+    that is reachable both ways (with the tiles it sees), or None."""
+    T, kind, b, seen = option
+    T_base_ref = invert(bases[b])
+    if from_start(T_base_ref @ T):
+        return option
+    for roll in cfg.rolls_deg:
+        if roll % 360.0 == 0.0:
+            continue
+        R = _rolled(T, roll)
+        if reachable(T_base_ref @ R) and from_start(T_base_ref @ R):
+            sees = {i for i, t in enumerate(tiles) if _sees(R, t, intrinsics, cfg)}
+            return (R, kind, b, sees) if sees else None
+    return None
+
+
 def reachable_roll(
     T0: FloatArray, T_ref_base: FloatArray, cfg: ScanConfig, reachable: Reachable
 ) -> FloatArray | None:
@@ -356,12 +412,15 @@ def plan_scan(
     config: ScanConfig | None = None,
     base_positions: Sequence[FloatArray] | str | None = None,
     start_position_m: ArrayLike | None = None,
+    from_start: Reachable | None = None,
 ) -> ScanPlan:
     """Viewpoints covering every tile of ``patches``, each reachable from one base position.
 
     ``reachable(T_base_camera)`` decides reachability in a base position's own frame. With
     ``base_positions=None`` only the robot's current position is used; ``"auto"`` proposes
     positions along the pack's long axis (``ScanConfig.base_step_m``) and uses only the ones needed.
+    ``from_start`` (same frame; ``straight_path_reachability``) also has to hold for the low side views,
+    which the run takes by a straight move from the start pose.
     """
     cfg = config or ScanConfig()
     tiles = [t for p in patches for t in p.tiles(cfg.tile_m)]
@@ -409,6 +468,14 @@ def plan_scan(
         best = max(helpful, key=gain)
         if best[2] not in used_bases and any(o[2] in used_bases for o in helpful):
             best = max((o for o in helpful if o[2] in used_bases), key=gain)
+        if best[1] == "tilted" and from_start is not None:
+            # checked only for the views the cover picks: a path check costs a hundred IK solutions
+            replacement = _side_view_from_start(best, bases, tiles, intrinsics, cfg, reachable, from_start)
+            if replacement is not best:
+                options = [o for o in options if o is not best]
+                if replacement is not None:
+                    options.append(replacement)
+                continue
         new = sorted(best[3] & uncovered)
         chosen.append((best[0], best[1], best[2], new + sorted(best[3] - set(new))))
         uncovered -= best[3]

@@ -20,6 +20,7 @@ from activescrew.mapping.plan import (
     ik_reachability,
     patches_from_pack,
     plan_scan,
+    straight_path_reachability,
 )
 from activescrew.mapping.scan import MapConfig, MapResult, PackMapper
 
@@ -60,6 +61,9 @@ def plan_for_cell(
         sim_reachability(cell),
         cfg.scan,
         start_position_m=cell.T_base_camera[:3, 3],
+        from_start=straight_path_reachability(
+            cell.arm.tcp_pose(), cell.config.T_flange_camera, cell.arm.joint_positions(), cell.config.limits
+        ),
     )
 
 
