@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from activescrew.geometry.transforms import invert, rotation_angle
 from activescrew.hardware.interfaces import CollisionError, MoveResult
 from activescrew.hardware.safety import SafetyLimits
 from activescrew.mapping.plan import ScanPlan
 from activescrew.mapping.scan import MapConfig, PackMapper
+from activescrew.sim import ur10e
+from activescrew.sim.config import default_T_flange_camera
 
 from .active_fakes import FakeArm
 from .test_mapping_fusion import obs
@@ -80,3 +83,48 @@ def test_a_screw_seen_only_steeply_is_mapped_but_not_aligned_with() -> None:
     mapped = mapper._fuse()
     assert len(mapped) == 1 and mapped[0].needs_revisit
     np.testing.assert_allclose(mapped[0].position_base_m, p)
+
+
+class IKArm(FakeArm):
+    """FakeArm whose joints are the UR10e IK solution nearest its last joints."""
+
+    def __init__(self, T_base_tcp: np.ndarray, limits: SafetyLimits, T_tcp_camera: np.ndarray) -> None:
+        super().__init__(T_base_tcp, limits, T_tcp_camera)
+        self._q = ur10e.inverse(T_base_tcp)[0]
+
+    def joint_positions(self) -> np.ndarray:
+        solution = ur10e.ik_closest(self._T, self._q)
+        assert solution is not None
+        self._q = np.asarray(solution)
+        return self._q.copy()
+
+
+def _rolled_view(T_camera: np.ndarray, dx: float, roll_deg: float) -> np.ndarray:
+    a = np.radians(roll_deg)
+    R = np.eye(4)
+    R[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    T = T_camera @ R
+    T[0, 3] += dx
+    return T
+
+
+def test_a_view_rolled_almost_half_a_turn_is_taken_rolled_back_by_half_a_turn() -> None:
+    T_tcp_camera = default_T_flange_camera()
+    T_camera = _at(0.6, 0.0)
+    arm = IKArm(T_camera @ invert(T_tcp_camera), SafetyLimits(), T_tcp_camera)
+    plan = ScanPlan(viewpoints=[], base_positions=[np.eye(4)], tiles=[])
+    mapper = PackMapper(None, None, arm, plan, None, reachable=lambda T: True)  # type: ignore[arg-type]
+    far = _rolled_view(T_camera, 0.1, 170.0)
+    chosen = mapper._least_turn(far)
+    # the same image footprint: same position and optical axis, the roll 180 deg away
+    np.testing.assert_allclose(chosen[:3, 3], far[:3, 3])
+    np.testing.assert_allclose(chosen[:3, 2], far[:3, 2], atol=1e-12)
+    np.testing.assert_allclose(chosen[:3, 0], -far[:3, 0], atol=1e-12)
+    assert np.degrees(rotation_angle(T_camera, chosen)) < 15.0
+    near = _rolled_view(T_camera, 0.1, 10.0)
+    np.testing.assert_allclose(mapper._least_turn(near), near)
+    # off, or when the rolled view is unreachable, the view stays as planned
+    off = PackMapper(None, None, arm, plan, MapConfig(least_turn_roll=False), reachable=lambda T: True)  # type: ignore[arg-type]
+    np.testing.assert_allclose(off._least_turn(far), far)
+    blocked = PackMapper(None, None, arm, plan, None, reachable=lambda T: bool(np.allclose(T, far)))  # type: ignore[arg-type]
+    np.testing.assert_allclose(blocked._least_turn(far), far)

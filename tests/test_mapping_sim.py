@@ -163,7 +163,9 @@ def test_a_flat_false_detection_is_not_mapped():
     nearest = {}
     for min_height in (0.0, MapConfig().min_head_height_m):
         with SimCell(SEED) as cell:
-            result, _ = map_simulated_pack(cell, _PrintedHexDetector(cell), MapConfig(min_head_height_m=min_height))
+            # look-past views off: the print lies in plain view, and the test stays short
+            config = MapConfig(min_head_height_m=min_height, look_past_views=0)
+            result, _ = map_simulated_pack(cell, _PrintedHexDetector(cell), config)
         nearest[min_height] = min(float(np.linalg.norm(s.position_base_m - _PrintedHexDetector.SPOT))
                                   for s in result.screws)
     assert nearest[0.0] < 0.005  # without the height check the print becomes a screw
@@ -180,7 +182,7 @@ def test_head_height_limits_are_checked():
 def test_map_with_the_pack_box_measured_from_an_overview_frame(tmp_path, capsys):
     out = tmp_path / "map.json"
     code = main(["map", "--sim", "--seed", str(SEED), "--truth-detector", "--pack-box", "view",
-                 "--report", str(tmp_path / "report"), "--json", str(out)])
+                 "--look-past-views", "0", "--report", str(tmp_path / "report"), "--json", str(out)])
     assert code == 0
     printed = capsys.readouterr().out
     assert "pack box from the view" in printed and "--pack-box " in printed

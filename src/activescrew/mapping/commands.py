@@ -10,6 +10,7 @@ from typing import Any
 
 def configure_map(parser: argparse.ArgumentParser) -> None:
     from activescrew.active.commands import add_box_refiner_options, add_cell_options, add_detector_options
+    from activescrew.mapping.scan import MapConfig
 
     add_cell_options(parser, "map the pack")
     # off: in the map's many oblique scan views the mirrored pass's extra boxes cost precision
@@ -32,9 +33,10 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="simulated pack (0)")
     parser.add_argument("--no-revisit", action="store_true", help="do not revisit screws seen only obliquely")
-    parser.add_argument("--look-past-views", type=int, default=0, metavar="N",
+    parser.add_argument("--look-past-views", type=int, default=MapConfig().look_past_views, metavar="N",
                         help="after the scan, at most N views past cables and busbars at surface parts no view "
-                             "has seen (default 0 = off; docs/mapping.md has what it gains and costs)")
+                             f"has seen (default {MapConfig().look_past_views}; 0 = off, a shorter cycle; "
+                             "docs/mapping.md has what they gain and cost)")
     parser.add_argument("--json", dest="json_out", help="write map.json here")
     parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder")
 

@@ -10,6 +10,7 @@ are revisited. Every detection is kept with its camera pose and fused at the end
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -70,7 +71,10 @@ class MapConfig:
     cluster_angle_deg: float = 10.0  # ...when their axes agree within this, deg
     attempted_radius_m: float = 0.015  # a screw this close to an earlier alignment target is not retried, m
     revisit: bool = True  # revisit screws seen only obliquely after the scan
-    look_past_views: int = 0  # >0: at most this many views past occluders at surface parts still hidden
+    # take a scan or look-past view rolled by 180 deg when that turns the camera less from where it is: the
+    # image covers the same ground, and the wrist need not spin (half a turn takes 6.3 s at 0.5 rad/s)
+    least_turn_roll: bool = True
+    look_past_views: int = 10  # at most this many views past occluders at surface parts still hidden (0: off)
     coverage: CoverageConfig = field(default_factory=CoverageConfig)  # what counts as hidden; look-past views
     max_alignments: int = 300  # active-loop runs at most (scan and revisits together)
     border_px: float = 2.0  # boxes this close to the image border are truncated (weighted down), px
@@ -292,6 +296,8 @@ class PackMapper:
             if vp.kind == "tilted" or index > 0 and self.plan.viewpoints[index - 1].kind == "tilted":
                 # low side views: leave and reach them from the start pose, where the plan checked them
                 self._go_home()
+            if vp.kind != "tilted":  # the plan checked the side views' straight way from the start pose as planned
+                T_target = self._least_turn(T_target)
             error = self._move_camera(T_target)
             for roll in (90.0, -90.0, 180.0):
                 if not error:
@@ -383,7 +389,7 @@ class PackMapper:
             T_ref_camera, gain = choice
             tried.append(T_ref_camera)
             self.meter.phase = "look_past"
-            error = self._move_camera(invert(self.T_ref_base) @ T_ref_camera)
+            error = self._move_camera(self._least_turn(invert(self.T_ref_base) @ T_ref_camera))
             if error:
                 self.progress(f"look-past view skipped: {error}")
                 continue
@@ -402,6 +408,24 @@ class PackMapper:
             done = len(self.view_records)
             self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
         return taken
+
+    def _least_turn(self, T_base_camera: FloatArray) -> FloatArray:
+        """``T_base_camera`` or the same view rolled by 180 deg, whichever the arm reaches with the smaller
+        largest joint move from its present joints (UR10e IK; a wrist wound up near its limit counts what
+        unwinding costs), if reachable: a rectangular image rolled by 180 deg covers the same ground."""
+        if not self.config.least_turn_roll:
+            return T_base_camera
+        flipped = T_base_camera @ _roll(180.0)
+        q = self.meter.joint_positions()
+        T_camera_tcp = invert(self.meter.T_tcp_camera)
+
+        def largest_joint_move(T: FloatArray) -> float:
+            solution = ur10e.ik_closest(T @ T_camera_tcp, q)
+            return math.inf if solution is None else float(np.max(np.abs(np.asarray(solution) - q)))
+
+        if largest_joint_move(flipped) < largest_joint_move(T_base_camera) and self.reachable(flipped):
+            return flipped
+        return T_base_camera
 
     def _mark_detected(self, samples: SurfaceSamples, first: int) -> int:
         """Mark the surroundings of observations ``first`` onwards observed; returns how many there are."""
