@@ -65,7 +65,7 @@ def test_map_finds_the_screws_once_each(mapped):
     assert gaps.min() > 0.005  # no duplicates left in the map
 
 
-def test_look_past_views_are_taken_where_cables_hide_a_surface(tmp_path):
+def test_look_past_views_are_taken_where_cables_hide_a_surface(tmp_path, capsys):
     out = tmp_path / "map.json"
     # pack 10001: parts of its surfaces are hidden behind other parts in every planned view
     code = main(["map", "--sim", "--seed", "10001", "--truth-detector", "--look-past-views", "2",
@@ -74,6 +74,9 @@ def test_look_past_views_are_taken_where_cables_hide_a_surface(tmp_path):
     doc = json.loads(out.read_text())
     assert 1 <= doc["cycle"]["look_past_views"] <= 2
     assert doc["cycle"]["motion_s"]["look_past"] > 0
+    # the printed summary names each motion part with its seconds
+    motion = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| arm motion (s)"))
+    assert f"look_past {doc['cycle']['motion_s']['look_past']}" in motion and "align" in motion
     assert doc["truth"]["recall"] >= 0.9 and doc["truth"]["precision"] >= 0.9
     assert sorted(s["order"] for s in doc["screws"]) == list(range(len(doc["screws"])))
 

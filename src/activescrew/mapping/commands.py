@@ -76,7 +76,7 @@ def _summary(result: Any, truth: dict[str, Any] | None, label: str) -> None:
         ("active loops (converged)", f"{cycle['active_loops']} ({cycle['converged_loops']})"),
         ("flagged for revisit / still unaligned", f"{cycle['flagged_for_revisit']} / {cycle['unresolved']}"),
         ("cycle time total / per screw (s)", f"{cycle['total_s']} / {cycle['per_screw_s']}"),
-        ("arm motion scan / align / revisit (s)", " / ".join(str(v) for v in cycle["motion_s"].values())),
+        ("arm motion (s)", ", ".join(f"{k} {v}" for k, v in cycle["motion_s"].items())),
         ("perception (s)", ", ".join(f"{k} {v}" for k, v in cycle["perception_s"].items())),
         ("unscrewing path (m)", cycle["tool_path_m"]),
     ]
