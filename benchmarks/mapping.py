@@ -83,8 +83,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--first-seed", type=int, default=10_000, help="first pack seed (10000, held out)")
     parser.add_argument("--weights", help="detector checkpoint; default: the simulator-truth detector double")
     parser.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold (0.25)")
-    parser.add_argument("--look-past-views", type=int, default=MapConfig().look_past_views,
-                        help=f"at most this many look-past views per pack ({MapConfig().look_past_views}, the "
+    look_past_default = MapConfig().look_past_views
+    parser.add_argument("--look-past-views", type=int, default=look_past_default,
+                        help=f"at most this many look-past views per pack ({look_past_default}, the "
                              "MapConfig default; 0 = off)")
     parser.add_argument("--box-refiner", help="box-refiner checkpoint or 'depth' (default: the shipped refiner)")
     parser.add_argument("--flip-tta", action="store_true", help="also detect in the mirrored frame (map default: off)")

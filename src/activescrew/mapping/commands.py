@@ -33,9 +33,10 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="simulated pack (0)")
     parser.add_argument("--no-revisit", action="store_true", help="do not revisit screws seen only obliquely")
-    parser.add_argument("--look-past-views", type=int, default=MapConfig().look_past_views, metavar="N",
+    look_past_default = MapConfig().look_past_views
+    parser.add_argument("--look-past-views", type=int, default=look_past_default, metavar="N",
                         help="after the scan, at most N views past cables and busbars at surface parts no view "
-                             f"has seen (default {MapConfig().look_past_views}; 0 = off, a shorter cycle; "
+                             f"has seen (default {look_past_default}; 0 = off, a shorter cycle; "
                              "docs/mapping.md has what they gain and cost)")
     parser.add_argument("--json", dest="json_out", help="write map.json here")
     parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder")

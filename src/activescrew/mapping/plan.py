@@ -348,20 +348,16 @@ def _side_view_from_start(
     reachable: Reachable,
     from_start: Reachable,
 ) -> tuple[FloatArray, str, int, set[int]] | None:
-    """``option`` when the start pose reaches it by a straight move; else the first other roll of it
-    that is reachable both ways (with the tiles it sees), or None."""
+    """``option`` when the start pose reaches it by a straight move; else the first roll of it that is
+    reachable both ways (with the tiles it sees), or None."""
     T, kind, b, seen = option
-    T_base_ref = invert(bases[b])
-    if from_start(T_base_ref @ T):
+    if from_start(invert(bases[b]) @ T):
         return option
-    for roll in cfg.rolls_deg:
-        if roll % 360.0 == 0.0:
-            continue
-        R = _rolled(T, roll)
-        if reachable(T_base_ref @ R) and from_start(T_base_ref @ R):
-            sees = {i for i, t in enumerate(tiles) if _sees(R, t, intrinsics, cfg)}
-            return (R, kind, b, sees) if sees else None
-    return None
+    R = reachable_roll(T, bases[b], cfg, lambda T_base_camera: reachable(T_base_camera) and from_start(T_base_camera))
+    if R is None:
+        return None
+    sees = {i for i, t in enumerate(tiles) if _sees(R, t, intrinsics, cfg)}
+    return (R, kind, b, sees) if sees else None
 
 
 def reachable_roll(
