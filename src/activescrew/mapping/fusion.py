@@ -35,6 +35,11 @@ class FusionConfig:
     oblique_gain: float = 3.0  # sigma grows by (1 + gain * tan(view angle)): aligned views weigh more
     truncated_factor: float = 10.0  # sigma multiplier for boxes cut by the image border
     size_power: float = 4.0  # weight x (box size / the screw's largest box)^power: hiding shrinks boxes
+    # a box whose raised part stands this much higher than the median of the screw's boxes takes in
+    # something above the head (a cable or busbar edge, mostly in close aligned views, whose centre is then
+    # 5-11 mm off): its weight is multiplied by tall_head_factor (chosen on packs 11000-11039), m
+    tall_head_excess_m: float = 0.003
+    tall_head_factor: float = 0.1  # ...the weight multiplier (1 = off), -
     max_view_angle_deg: float = 52.0  # detections seen more obliquely are not fused (box centre off), deg
     # ...except that a screw detected well only from views up to this angle (beside or under a busbar's
     # edge: the other views see nothing, or only part of the head) is mapped with them, when no mapped
@@ -82,6 +87,11 @@ class FusionConfig:
             )
         if self.min_views_all_unreliable < 1:
             raise ValueError(f"FusionConfig.min_views_all_unreliable must be >= 1, got {self.min_views_all_unreliable}")
+        if self.tall_head_excess_m <= 0 or not 0.0 <= self.tall_head_factor <= 1.0:
+            raise ValueError(
+                "FusionConfig: tall_head_excess_m must be positive (m) and tall_head_factor in [0, 1], got "
+                f"{self.tall_head_excess_m} and {self.tall_head_factor}"
+            )
         if self.weak_max_sigma_m <= 0:
             raise ValueError(f"FusionConfig.weak_max_sigma_m must be positive (m), got {self.weak_max_sigma_m}")
         if not 0.0 < self.max_view_angle_deg <= self.steep_only_max_view_angle_deg <= 90.0:
@@ -328,14 +338,26 @@ def metric_box_size_m(obs: Observation) -> float | None:
 
 
 def _weights(obs: list[Observation], cfg: FusionConfig) -> FloatArray:
-    """Inverse variances, lowered for boxes smaller than the group's largest (partly hidden screws)."""
+    """Inverse variances, lowered for boxes smaller than the group's largest (partly hidden screws) and
+    for boxes whose raised part stands well above the group's median (something above the head)."""
     w = np.array([1.0 / observation_sigma_m(o, cfg) ** 2 for o in obs])
     sizes = [metric_box_size_m(o) for o in obs]
     known = [s for s in sizes if s is not None and s > 0]
     if known:
         biggest = max(known)
         w = w * np.array([1.0 if s is None else (s / biggest) ** cfg.size_power for s in sizes])
-    return w
+    return w * _tall_head_factors(obs, cfg)
+
+
+def _tall_head_factors(obs: list[Observation], cfg: FusionConfig) -> FloatArray:
+    """``cfg.tall_head_factor`` for observations whose head height exceeds the median of those that have
+    one by more than ``cfg.tall_head_excess_m``, else 1 (needs two head heights)."""
+    heights = np.array([np.nan if o.head_height_m is None else o.head_height_m for o in obs], dtype=float)
+    known = np.isfinite(heights)
+    if known.sum() < 2:
+        return np.ones(len(obs))
+    tall = known & (heights - float(np.median(heights[known])) > cfg.tall_head_excess_m)
+    return np.where(tall, cfg.tall_head_factor, 1.0)
 
 
 def _consistent(obs: list[Observation], cfg: FusionConfig) -> list[Observation]:
