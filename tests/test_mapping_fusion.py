@@ -1,5 +1,7 @@
 """Fusion of constructed detections: duplicates merged, neighbours kept apart, class vote, weights."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -340,18 +342,16 @@ def test_a_steep_sighting_of_a_mapped_screw_adds_no_second_entry():
 
 
 def test_a_box_that_takes_in_something_above_the_head_weighs_little():
-    from dataclasses import replace
-
     p = np.array([0.5, 0.0, 0.1])
     # a close aligned view whose box takes in a cable: raised part 12 mm, centre 4.5 mm off
     aligned = replace(obs(p, 0, offset=(0.0045, 0.0, 0.0)), head_height_m=0.012)
     oblique = [replace(obs(p, v, tilt=40.0, azimuth=90.0 * v), head_height_m=0.004) for v in (1, 2, 3)]
     screw = fuse([aligned, *oblique])[0]
     assert np.linalg.norm(screw.position_base_m - p) < 0.002
-    unweighted = fuse([aligned, *oblique], FusionConfig(tall_head_factor=1.0))[0]
+    off = FusionConfig(tall_head_factor=1.0)
+    unweighted = fuse([aligned, *oblique], off)[0]
     assert np.linalg.norm(unweighted.position_base_m - p) > 0.003
     # the same heights everywhere, or a single known height, change nothing
-    off = FusionConfig(tall_head_factor=1.0)
     for height in (0.012, None):
         group = [aligned, *(replace(o, head_height_m=height) for o in oblique)]
         assert np.allclose(fuse(group)[0].position_base_m, fuse(group, off)[0].position_base_m)
