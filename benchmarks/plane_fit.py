@@ -113,12 +113,16 @@ def main() -> None:
     rows = []
     pooled: dict[str, list[float]] = {m: [] for m in methods}
     times: dict[str, list[float]] = {"ours": [], "ours_unrefined": [], "open3d": []}
+    fit_windows: list[int] = []  # the window of each timed fit
+    fit_points: list[int] = []  # ...and its number of points
     for z, window, out, tilt in itertools.product(zs, windows, outliers, tilts):
         errs: dict[str, list[float]] = {m: [] for m in methods}
         for _ in range(args.trials):
             patch = make_patch(rng, z, window, out, tilt)
             n_true = patch.normal
             seed = int(rng.integers(1 << 31))
+            fit_windows.append(window)
+            fit_points.append(len(patch.points))
             t0 = time.perf_counter()
             fit = fit_plane_ransac(patch.points, threshold=args.threshold, seed=seed)
             times["ours"].append(time.perf_counter() - t0)
@@ -173,6 +177,14 @@ def main() -> None:
         if pooled[m]:
             ms = f"{1000 * np.median(times[m]):.2f}" if m in times and times[m] else "-"
             print(f"| {m} | {np.median(pooled[m]):.3f} | {np.percentile(pooled[m], 95):.3f} | {ms} |")
+    print()
+    print("| window (px) | points per fit (median) | " + " | ".join(f"{m} median ms" for m in times) + " |")
+    print("|---|---|" + "---|" * len(times))
+    by_window = np.array(fit_windows)
+    for window in windows:
+        sel = by_window == window
+        cells = [f"{1000 * np.median(np.array(t)[sel]):.2f}" if t else "-" for t in times.values()]
+        print(f"| {window} | {int(np.median(np.array(fit_points)[sel]))} | " + " | ".join(cells) + " |")
     print()
     print(f"worst cell ours/oracle median ratio: {worst['ours_median_deg'] / worst['oracle_median_deg']:.2f} "
           f"(z {worst['z_m']}, window {worst['window_px']}, outliers {worst['outliers']}, tilt {worst['tilt_deg']})")

@@ -2,6 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
+from activescrew.geometry import plane as plane_module
 from activescrew.geometry.camera import Intrinsics, deproject, depth_to_points
 from activescrew.geometry.plane import (
     PlaneFitError,
@@ -78,6 +79,46 @@ def test_ransac_is_reproducible_with_seed_and_adapts_iterations():
     assert a.iterations > clean.iterations  # half outliers need more hypotheses (Eq. 3)
     capped = fit_plane_ransac(mixed_pts, seed=7, max_iterations=5)
     assert capped.iterations == 5
+
+
+@pytest.mark.parametrize(("first", "per_batch"), [(1, 1), (8, 64), (64, 5)])
+def test_ransac_batching_does_not_change_the_fit(monkeypatch, first, per_batch):
+    # the hypotheses come from one random stream and are replayed in order, so how they are batched
+    # for numpy changes nothing; 3 600 points + outliers also take the scoring-subset path
+    rng = np.random.default_rng(11)
+    pts, _ = plane_patch([0.2, -0.3, -1.0], size=60, rng=rng)
+    pts = np.vstack([pts, rng.uniform([-0.05, -0.05, 0.3], [0.05, 0.05, 0.5], (1200, 3))])
+    reference = fit_plane_ransac(pts, seed=3)
+    monkeypatch.setattr(plane_module, "_FIRST_BATCH", first)
+    monkeypatch.setattr(plane_module, "_HYPOTHESES_PER_BATCH", per_batch)
+    fit = fit_plane_ransac(pts, seed=3)
+    assert fit.iterations == reference.iterations
+    np.testing.assert_array_equal(fit.inliers, reference.inliers)
+    np.testing.assert_allclose(fit.normal, reference.normal, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("use_ray", [True, False])
+def test_masked_refit_equals_the_public_fit_on_the_same_points(use_ray):
+    rng = np.random.default_rng(2)
+    pts, _ = plane_patch([0.5, 0.2, -1.0], z0=0.5, size=40, rng=rng)
+    mask = rng.random(len(pts)) < 0.7
+    normal, offset = plane_module._MaskedPlaneSolver(np.ascontiguousarray(pts.T), use_ray)(mask)
+    expected = (fit_plane_inverse_depth if use_ray else fit_plane_tls)(pts[mask])
+    sign = 1.0 if normal @ expected.normal > 0 else -1.0
+    np.testing.assert_allclose(sign * normal, expected.normal, atol=1e-12)
+    assert sign * offset == pytest.approx(expected.offset_m, abs=1e-12)
+
+
+@pytest.mark.parametrize("sigma_mm", [0.2, 0.5, 0.9])
+def test_noise_estimate_from_gated_residuals(sigma_mm):
+    gate = 0.0015
+    residuals = np.abs(np.random.default_rng(4).normal(0.0, sigma_mm / 1000, 200_000))
+    estimate = plane_module._sigma_from_truncated(residuals, gate)
+    assert estimate == pytest.approx(sigma_mm / 1000, rel=0.03)
+    inside = residuals[residuals < gate]
+    ratio = np.sqrt(np.mean(inside**2)) / gate
+    table = np.interp(ratio, plane_module._RATIO_TABLE, plane_module._SIGMA_TABLE) * gate
+    assert estimate == pytest.approx(table, rel=1e-12)
 
 
 def test_inlier_limit_stops_early():

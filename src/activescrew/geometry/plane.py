@@ -6,6 +6,7 @@ A plane is ``normal . p = d`` with a unit normal oriented toward the observing c
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -16,9 +17,12 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 # Hypotheses scored per numpy call in RANSAC: big enough to amortise Python overhead, small enough
-# that the [N, batch] distance matrix stays in cache for the usual 1-10k background points.
+# that the [batch, N] distance matrix stays in cache for the usual 1-10k background points.
 _HYPOTHESES_PER_BATCH = 64
-_FIRST_BATCH = 8
+# The first batch: k is 7-20 at 20-40 % outliers, so one batch of 32 usually ends the search (a
+# second call costs more than the surplus hypotheses). Batching does not change the result: the
+# hypotheses are drawn from one stream and replayed in order.
+_FIRST_BATCH = 32
 _SCORING_POINTS = 2048
 _MAX_REFINE_ROUNDS = 20
 
@@ -51,7 +55,8 @@ def _validate_points(points: ArrayLike, minimum: int) -> FloatArray:
     p = np.asarray(points, dtype=float)
     if p.ndim != 2 or p.shape[1] != 3:
         raise PlaneFitError(f"points must have shape [N, 3], got {p.shape}")
-    if not np.all(np.isfinite(p)):
+    # the sum is finite for finite points (unless they are near 1e308), and is cheaper than isfinite
+    if not np.isfinite(p.sum()) and not np.all(np.isfinite(p)):
         bad = int(np.count_nonzero(~np.all(np.isfinite(p), axis=1)))
         raise PlaneFitError(f"{bad} of {len(p)} points contain NaN or inf; drop invalid depth first")
     if len(p) < minimum:
@@ -71,7 +76,7 @@ def _tls_normal(p: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     return vt[-1], centroid, s
 
 
-def _check_spread(s: FloatArray, scale: float, n_points: int) -> None:
+def _check_spread(s: FloatArray | list[float], scale: float, n_points: int) -> None:
     if s[0] <= 1e-12 * max(scale, 1.0):
         raise PlaneFitError(f"all {n_points} points are identical; a plane needs spread in two directions")
     if s[1] <= 1e-7 * s[0]:
@@ -130,38 +135,41 @@ def fit_plane_inverse_depth(points: ArrayLike) -> PlaneFit:
 
 def _sample_planes(
     p: FloatArray, rng: np.random.Generator, count: int, sample_size: int, scale: float
-) -> tuple[FloatArray, FloatArray]:
-    """Fit ``count`` planes to random subsets of ``sample_size`` points; returns normals [H, 3], offsets [H].
+) -> tuple[FloatArray, BoolArray]:
+    """Fit ``count`` planes to random subsets of ``sample_size`` points; returns planes [H, 4] (unit normal,
+    offset) and which subsets gave a plane [H].
 
     Degenerate subsets (repeated or collinear points) get a zero normal and are never chosen; ``scale``
     is the points' magnitude (m) that the degeneracy test is relative to.
     """
     idx = rng.integers(0, len(p), size=(count, sample_size))
     subsets = p[idx]  # [H, n, 3]
+    planes = np.empty((count, 4))  # [H, 4]: normal, offset
+    normals = planes[:, :3]
     if sample_size == 3:
-        a = subsets[:, 1] - subsets[:, 0]  # [H, 3]
-        b = subsets[:, 2] - subsets[:, 0]
-        normals = np.column_stack(
-            [
-                a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-                a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
-            ]
-        )  # [H, 3], a x b without np.cross's overhead
-        centroids = subsets.mean(axis=1)
+        p0, p1, p2 = subsets[:, 0], subsets[:, 1], subsets[:, 2]  # [H, 3] each
+        a = p1 - p0
+        b = p2 - p0
+        # a x b without np.cross's overhead
+        np.subtract(a[:, 1] * b[:, 2], a[:, 2] * b[:, 1], out=normals[:, 0])
+        np.subtract(a[:, 2] * b[:, 0], a[:, 0] * b[:, 2], out=normals[:, 1])
+        np.subtract(a[:, 0] * b[:, 1], a[:, 1] * b[:, 0], out=normals[:, 2])
+        centroids = (p0 + p1 + p2) / 3.0
     else:
         centroids = subsets.mean(axis=1)
         centred = subsets - centroids[:, None, :]
         cov = np.einsum("hni,hnj->hij", centred, centred)  # [H, 3, 3]
         eigvals, eigvecs = np.linalg.eigh(cov)
-        normals = eigvecs[:, :, 0]
         # second eigenvalue ~0 means the subset is collinear
-        normals = normals * (eigvals[:, 1:2] > 1e-12 * np.maximum(eigvals[:, 2:3], 1e-300))
-    norms = np.linalg.norm(normals, axis=1, keepdims=True)
-    valid = norms[:, 0] > 1e-10 * scale**2
-    normals = np.where(valid[:, None], normals / np.where(norms > 0, norms, 1.0), 0.0)
-    offsets = np.einsum("hi,hi->h", normals, centroids)
-    return normals, offsets
+        normals[:] = eigvecs[:, :, 0] * (eigvals[:, 1:2] > 1e-12 * np.maximum(eigvals[:, 2:3], 1e-300))
+    norms = np.linalg.norm(normals, axis=1)  # [H]
+    valid = norms > 1e-10 * scale**2
+    # divided, not multiplied by the reciprocal: the planes are those of the sequential algorithm to the bit
+    np.divide(normals, np.where(valid, norms, 1.0)[:, None], out=normals)
+    if not valid.all():
+        normals[~valid] = 0.0  # degenerate subsets get a zero normal
+    np.einsum("hi,hi->h", normals, centroids, out=planes[:, 3])
+    return planes, valid
 
 
 def _required_iterations(inlier_ratio: float, probability: float, sample_size: int) -> float:
@@ -212,31 +220,36 @@ def fit_plane_ransac(
     # uses every point.
     scoring = p if len(p) <= _SCORING_POINTS else p[rng.choice(len(p), _SCORING_POINTS, replace=False)]
     n_points = len(scoring)
-    p32 = scoring.astype(np.float32)
-    scale = max(float(np.abs(scoring).max()), 1e-9)
-    centred = scoring - scoring.mean(axis=0)
-    _check_spread(np.sqrt(np.maximum(np.linalg.eigvalsh(centred.T @ centred)[::-1], 0.0)), scale, len(p))
+    # [3, N] columns: reductions over a row of an [N, 3] array are several times slower
+    scoring_cols = np.ascontiguousarray(scoring.T)
+    # [4, N] float32: the coordinates and a row of -1, so that one product gives n . p - d
+    scoring32 = np.empty((4, n_points), dtype=np.float32)
+    scoring32[:3] = scoring_cols
+    scoring32[3] = -1.0
+    scale = max(float(np.abs(scoring_cols).max()), 1e-9)
+    centred = scoring_cols - (scoring_cols.sum(axis=1) / n_points)[:, None]
+    spread = [math.sqrt(max(e, 0.0)) for e in reversed(np.linalg.eigvalsh(centred @ centred.T).tolist())]
+    _check_spread(spread, scale, len(p))
     best_count = -1
     best_normal = np.zeros(3)
     best_offset = 0.0
     required = np.inf
     iterations = 0
     while iterations < max_iterations and iterations < required:
-        # the first batch is small: with a clean surface k is reached after a handful of hypotheses
         wanted = _FIRST_BATCH if iterations == 0 else required - iterations
         batch = int(min(_HYPOTHESES_PER_BATCH, max_iterations - iterations, max(wanted, 1)))
-        normals, offsets = _sample_planes(scoring, rng, batch, sample_size, scale)
+        planes, valid = _sample_planes(scoring, rng, batch, sample_size, scale)
         # float32 scoring halves memory traffic; distances of 1e-4 m at 1 m keep 3 significant digits
-        distances = np.abs(p32 @ normals.T.astype(np.float32) - offsets.astype(np.float32))  # [N, H]
-        counts = np.count_nonzero(distances < threshold, axis=0)
-        counts[~normals.any(axis=1)] = -1
+        offsets32 = planes.astype(np.float32) @ scoring32  # [H, N]: n . p - d
+        counts = np.count_nonzero(np.abs(offsets32, out=offsets32) < threshold, axis=1)
+        counts[~valid] = -1
         # Algorithm 1 evaluates one hypothesis per iteration: replay the batch in order so that
         # the iteration count and the stopping rule are those of the sequential algorithm.
         for h in range(batch):
             iterations += 1
             if counts[h] > best_count:
                 best_count = int(counts[h])
-                best_normal, best_offset = normals[h], float(offsets[h])
+                best_normal, best_offset = planes[h, :3], float(planes[h, 3])
                 required = _required_iterations(best_count / n_points, probability, sample_size)
             if (inlier_limit is not None and best_count >= inlier_limit) or iterations >= required:
                 break
@@ -248,9 +261,13 @@ def fit_plane_ransac(
             f"among {n_points} points after {iterations} iterations"
         )
 
-    inliers = np.abs(p @ best_normal - best_offset) < threshold
-    use_ray = bool(np.all(p[:, 2] > 0)) if ray_fit is None else ray_fit
+    cols = scoring_cols if scoring is p else np.ascontiguousarray(p.T)
+    use_ray = bool(cols[2].min() > 0) if ray_fit is None else ray_fit
+    # Sets gated at the threshold are computed as p @ n on the [N, 3] rows: with a threshold equal to
+    # the depth quantisation step, points one step off the plane fall in or out by rounding, and this
+    # product rounds as it always did here.
     if not refine:
+        inliers = np.abs(p @ best_normal - best_offset) < threshold
         point = best_normal * best_offset
         normal = _orient_toward_origin(best_normal, point)
         residuals = p[inliers] @ best_normal - best_offset
@@ -258,73 +275,124 @@ def fit_plane_ransac(
 
     # Inlier gate and plane settle on the scoring subset first; a few rounds on every point follow.
     subset_inliers = np.abs(scoring @ best_normal - best_offset) < threshold
-    solve_subset = _MaskedPlaneSolver(scoring, use_ray)
+    solve_subset = _MaskedPlaneSolver(scoring_cols, use_ray)
     normal, offset = solve_subset(subset_inliers)
     # The refinement gate starts above the threshold: a threshold equal to the depth quantisation step
     # (1 mm) would otherwise cut through a quantisation level and let the fit tilt itself.
     gate = _REFINE_GATE_FACTOR * threshold
+    signed: FloatArray | None = None  # signed distances to the present plane, kept while it is current
     for _ in range(_MAX_REFINE_ROUNDS):
-        distances = np.abs(scoring @ normal - offset)
+        signed = _signed_distances(scoring_cols, normal, offset)
+        distances = np.abs(signed)
         # When the sensor noise is wider than the threshold, the inliers' residuals are a truncated
         # Gaussian; widen the gate to 2.5 sigma of the estimated noise so the fit is not starved.
-        sigma = _sigma_from_truncated(distances[distances < gate], gate)
+        sigma = _sigma_from_truncated(distances, gate)
         gate = max(_REFINE_GATE_FACTOR * threshold, _GATE_SIGMAS * sigma)
         new_inliers = distances < gate
-        if np.count_nonzero(new_inliers) < 3 or np.array_equal(new_inliers, subset_inliers):
+        if _settled(new_inliers, subset_inliers):
             break
         subset_inliers = new_inliers
         normal, offset = solve_subset(subset_inliers)
+        signed = None
     if scoring is not p:
-        solve = _MaskedPlaneSolver(p, use_ray)
+        signed = None  # those were the subset's
+        inliers = np.abs(p @ best_normal - best_offset) < threshold
+        solve = _MaskedPlaneSolver(cols, use_ray)
         for _ in range(_MAX_REFINE_ROUNDS):
-            new_inliers = np.abs(p @ normal - offset) < gate
-            if np.count_nonzero(new_inliers) < 3 or np.array_equal(new_inliers, inliers):
+            signed = _signed_distances(cols, normal, offset)
+            new_inliers = np.abs(signed) < gate
+            if _settled(new_inliers, inliers):
                 break
             inliers = new_inliers
             normal, offset = solve(inliers)
-    final_inliers = np.abs(p @ normal - offset) < gate
-    centroid = p[final_inliers].mean(axis=0) if final_inliers.any() else p.mean(axis=0)
-    point = centroid - (centroid @ normal - offset) * normal
-    residuals = p[final_inliers] @ normal - offset if final_inliers.any() else np.zeros(1)
+            signed = None
+    if signed is None:
+        signed = _signed_distances(cols, normal, offset)
+    final_inliers = np.abs(signed) < gate
+    count = int(np.count_nonzero(final_inliers))
+    weights = final_inliers.astype(np.float64) if count else np.ones(cols.shape[1])
+    centroid = (cols @ weights) / float(weights.sum())
+    point = centroid - (float(centroid @ normal) - offset) * normal
+    residuals = signed[final_inliers] if count else np.zeros(1)
     return PlaneFit(
         normal=_orient_toward_origin(normal, point),
         point=point,
         inliers=final_inliers,
         iterations=iterations,
-        rms_m=float(np.sqrt(np.mean(residuals**2))),
+        rms_m=math.sqrt(float(residuals @ residuals) / len(residuals)),
     )
+
+
+def _settled(new_inliers: BoolArray, inliers: BoolArray) -> bool:
+    """The refinement stops: fewer than 3 inliers left, or the same inlier set as before."""
+    count = int(np.count_nonzero(new_inliers))
+    return count < 3 or (count == int(np.count_nonzero(inliers)) and bool(np.array_equal(new_inliers, inliers)))
+
+
+def _signed_distances(cols: FloatArray, normal: FloatArray, offset: float) -> FloatArray:
+    """[N] signed distances of the points ``cols`` ([3, N], m) to ``normal . p = offset``, m."""
+    return normal @ cols - offset
 
 
 class _MaskedPlaneSolver:
     """Refits (normal, offset) on a subset of fixed points cheaply, by inverse depth or by TLS.
 
-    For the inverse-depth fit the normal equations of every point are stacked once ([N, 12]), so a
-    refit on any inlier mask is a single product with the mask.
+    For the inverse-depth fit the terms of every point's normal equations are computed once
+    ([9, N]), so a refit on an inlier mask is one product with the mask.
     """
 
-    def __init__(self, p: FloatArray, use_ray: bool) -> None:
-        self.p = p
+    def __init__(self, cols: FloatArray, use_ray: bool) -> None:
+        self.cols = cols  # [3, N], m
         self.use_ray = use_ray
         if use_ray:
-            z = p[:, 2]
-            design = np.column_stack([p[:, 0] / z, p[:, 1] / z, np.ones(len(p))])  # [N, 3]
-            outer = (design[:, :, None] * design[:, None, :]).reshape(len(p), 9)
-            self.normal_equations = np.hstack([outer, design / z[:, None]])  # [N, 12]
+            # [9, N]: for the rows (u, v, 1) = (x/z, y/z, 1) and the target 1/z of 1/z = a u + b v + c,
+            # the terms u u, u v, u, v v, v, u/z, v/z, 1/z and 1 of the Gram matrix and right-hand side
+            terms = np.empty((9, cols.shape[1]))
+            inv_z = np.divide(1.0, cols[2], out=terms[7])
+            u = np.multiply(cols[0], inv_z, out=terms[2])
+            v = np.multiply(cols[1], inv_z, out=terms[4])
+            np.multiply(u, u, out=terms[0])
+            np.multiply(u, v, out=terms[1])
+            np.multiply(v, v, out=terms[3])
+            np.multiply(u, inv_z, out=terms[5])
+            np.multiply(v, inv_z, out=terms[6])
+            terms[8] = 1.0
+            self.terms = terms
 
     def __call__(self, mask: BoolArray) -> tuple[FloatArray, float]:
+        # a product with the 0/1 mask: indexing with a boolean mask copies, and is 10x slower here
+        weights = mask.astype(np.float64)
         if self.use_ray:
-            sums = mask.astype(np.float64) @ self.normal_equations  # [12]
-            gram, rhs = sums[:9].reshape(3, 3), sums[9:]
-            if np.linalg.det(gram) > 1e-12 * np.trace(gram) ** 3:
-                coeffs = np.linalg.solve(gram, rhs)
-                scale = float(np.linalg.norm(coeffs))
-                if np.isfinite(scale) and scale > 1e-12:
-                    return coeffs / scale, 1.0 / scale
-        sub = self.p[mask]
-        centroid = sub.mean(axis=0)
-        centred = sub - centroid
-        normal = np.linalg.eigh(centred.T @ centred)[1][:, 0]
+            solved = _solve_inverse_depth(self.terms @ weights)
+            if solved is not None:
+                return solved
+        count = float(weights.sum())
+        centroid = (self.cols @ weights) / count
+        centred = (self.cols - centroid[:, None]) * weights
+        normal = np.linalg.eigh(centred @ centred.T)[1][:, 0]
         return normal, float(normal @ centroid)
+
+
+def _solve_inverse_depth(sums: FloatArray) -> tuple[FloatArray, float] | None:
+    """(normal, offset) of 1/z = a u + b v + c from the summed terms of ``_MaskedPlaneSolver`` ([9]);
+    None if singular.
+
+    A 3x3 solve by Cramer's rule in Python floats: numpy's linalg costs ~40 us a call on a 3x3.
+    """
+    suu, suv, su, svv, sv, sui, svi, si, n = sums.tolist()
+    # cofactors of the symmetric Gram matrix [[suu, suv, su], [suv, svv, sv], [su, sv, n]]
+    c00, c01, c02 = svv * n - sv * sv, sv * su - suv * n, suv * sv - svv * su
+    c11, c12, c22 = suu * n - su * su, suv * su - suu * sv, suu * svv - suv * suv
+    det = suu * c00 + suv * c01 + su * c02
+    if not det > 1e-12 * (suu + svv + n) ** 3:
+        return None
+    a = (c00 * sui + c01 * svi + c02 * si) / det
+    b = (c01 * sui + c11 * svi + c12 * si) / det
+    c = (c02 * sui + c12 * svi + c22 * si) / det
+    scale = math.sqrt(a * a + b * b + c * c)
+    if not math.isfinite(scale) or scale <= 1e-12:
+        return None
+    return np.array([a / scale, b / scale, c / scale]), 1.0 / scale
 
 
 _GATE_SIGMAS = 2.5
@@ -333,16 +401,25 @@ _MAX_GATE_FACTOR = 4.0  # the gate never widens beyond this many thresholds
 
 
 def _sigma_from_truncated(abs_residuals: FloatArray, gate: float) -> float:
-    """Noise sigma of a zero-mean Gaussian from residuals truncated at +-gate (moment inversion).
+    """Noise sigma of a zero-mean Gaussian from the residuals within +-gate of ``abs_residuals`` (moment inversion).
 
     The RMS of a Gaussian truncated at +-g grows with sigma toward g / sqrt(3) (uniform); the ratio
     RMS / g is inverted through a table. Returns at most _MAX_GATE_FACTOR * gate / _GATE_SIGMAS.
     """
-    if abs_residuals.size < 10:
+    inside = (abs_residuals < gate).astype(np.float64)
+    count = float(inside.sum())
+    if count < 10:
         return 0.0
-    ratio = float(np.sqrt(np.mean(abs_residuals**2))) / gate
-    # _RATIO_TABLE is increasing in sigma / gate, so interpolation inverts it
-    return float(np.interp(ratio, _RATIO_TABLE, _SIGMA_TABLE)) * gate
+    ratio = math.sqrt(float((abs_residuals * abs_residuals) @ inside) / count) / gate
+    # _RATIO_TABLE is increasing in sigma / gate, so interpolation inverts it (np.interp's, by hand:
+    # np.interp costs more than the rest of this function on one value)
+    i = bisect.bisect_left(_RATIO_LIST, ratio)
+    if i == 0:
+        return _SIGMA_LIST[0] * gate
+    if i == len(_RATIO_LIST):
+        return _SIGMA_LIST[-1] * gate
+    r0, r1, s0, s1 = _RATIO_LIST[i - 1], _RATIO_LIST[i], _SIGMA_LIST[i - 1], _SIGMA_LIST[i]
+    return (s0 + (s1 - s0) * (ratio - r0) / (r1 - r0)) * gate
 
 
 def _truncated_rms_ratio(sigma_over_gate: float) -> float:
@@ -356,3 +433,5 @@ def _truncated_rms_ratio(sigma_over_gate: float) -> float:
 
 _SIGMA_TABLE = np.linspace(0.02, _MAX_GATE_FACTOR / _GATE_SIGMAS, 400)
 _RATIO_TABLE = np.array([_truncated_rms_ratio(s) for s in _SIGMA_TABLE])
+_RATIO_LIST: list[float] = _RATIO_TABLE.tolist()
+_SIGMA_LIST: list[float] = _SIGMA_TABLE.tolist()
