@@ -361,3 +361,37 @@ def test_a_box_that_takes_in_something_above_the_head_weighs_little():
 def test_tall_head_options_are_checked(field, value):
     with pytest.raises(ValueError, match=field):
         FusionConfig(**{field: value})
+
+
+def test_head_height_speaks_against_a_class_the_box_cannot_have():
+    p = np.array([0.5, 0.1, 0.1])
+    # a screw head 3 mm proud: the network calls it a nut more confidently in two close views
+    nut_votes = [
+        replace(obs(p, v, cls="hex_nut", tilt=t, score=0.8), head_height_m=0.003) for v, t in ((0, 1.0), (1, 5.0))
+    ]
+    screw_votes = [replace(obs(p, v, tilt=t, score=0.5), head_height_m=0.003) for v, t in ((2, 2.0), (3, 8.0))]
+    assert fuse(nut_votes + screw_votes, FusionConfig(head_class_factor=1.0))[0].class_name == "hex_nut"
+    assert fuse(nut_votes + screw_votes)[0].class_name == "hex_screw"
+    # a nut on its stud, 10 mm proud, called a screw: the same the other way round
+    tall = [replace(o, class_name="hex_screw", head_height_m=0.010) for o in nut_votes] + [
+        replace(o, class_name="hex_nut", head_height_m=0.010) for o in screw_votes
+    ]
+    assert fuse(tall, FusionConfig(head_class_factor=1.0))[0].class_name == "hex_screw"
+    assert fuse(tall)[0].class_name == "hex_nut"
+    # heights that fit both classes, unknown heights and steep views leave the vote to the scores
+    for height in (0.007, None):
+        group = [replace(o, head_height_m=height) for o in nut_votes + screw_votes]
+        assert fuse(group)[0].class_name == "hex_nut"
+    steep = [replace(obs(p, v + 4, cls="hex_nut", tilt=35.0, azimuth=90.0 * v, score=0.8), head_height_m=0.003)
+             for v in range(2)]
+    steep_screws = [replace(obs(p, v + 6, tilt=35.0, azimuth=90.0 * v + 45.0, score=0.5), head_height_m=0.003)
+                    for v in range(2)]
+    assert fuse(steep + steep_screws)[0].class_name == "hex_nut"
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"head_class_factor": -0.1}, {"head_class_factor": 1.5}, {"nut_min_head_height_m": 0.01}]
+)
+def test_head_class_options_are_checked(kwargs):
+    with pytest.raises(ValueError, match="head"):
+        FusionConfig(**kwargs)

@@ -40,6 +40,15 @@ class FusionConfig:
     # 5-11 mm off): its weight is multiplied by tall_head_factor (chosen on packs 11000-11039), m
     tall_head_excess_m: float = 0.003
     tall_head_factor: float = 0.1  # ...the weight multiplier (1 = off), -
+    # A nut on its stud stands taller than a screw head on its washer: in views within
+    # head_class_max_angle_deg of the axis, a hex_nut box whose raised part is lower than nut_min_head_height_m,
+    # or a hex_screw box higher than screw_max_head_height_m, votes for its class with head_class_factor
+    # of its weight (the simulated packs' fasteners, views within 20 deg: nuts 6.1-10.9 mm, screws 3.7-7.8 mm,
+    # 5th-95th percentile; chosen on packs 11000-11039; set the factor to 1 for other fasteners), m
+    nut_min_head_height_m: float = 0.005
+    screw_max_head_height_m: float = 0.009
+    head_class_max_angle_deg: float = 20.0  # ...deg
+    head_class_factor: float = 0.2  # ...the vote multiplier (1 = off), -
     max_view_angle_deg: float = 52.0  # detections seen more obliquely are not fused (box centre off), deg
     # ...except that a screw detected well only from views up to this angle (beside or under a busbar's
     # edge: the other views see nothing, or only part of the head) is mapped with them, when no mapped
@@ -91,6 +100,12 @@ class FusionConfig:
             raise ValueError(
                 "FusionConfig: tall_head_excess_m must be positive (m) and tall_head_factor in [0, 1], got "
                 f"{self.tall_head_excess_m} and {self.tall_head_factor}"
+            )
+        if not 0.0 <= self.head_class_factor <= 1.0 or self.nut_min_head_height_m >= self.screw_max_head_height_m:
+            raise ValueError(
+                "FusionConfig: head_class_factor must be in [0, 1] and nut_min_head_height_m below "
+                f"screw_max_head_height_m, got {self.head_class_factor}, {self.nut_min_head_height_m} and "
+                f"{self.screw_max_head_height_m}"
             )
         if self.weak_max_sigma_m <= 0:
             raise ValueError(f"FusionConfig.weak_max_sigma_m must be positive (m), got {self.weak_max_sigma_m}")
@@ -173,10 +188,24 @@ def observation_sigma_m(obs: Observation, config: FusionConfig) -> float:
     return sigma * (config.truncated_factor if obs.truncated else 1.0)
 
 
+def class_vote(obs: Observation, config: FusionConfig) -> float:
+    """What ``obs`` adds to the vote for its class per unit of weight: its score, less where its head
+    height speaks against the class (``FusionConfig.nut_min_head_height_m`` and what follows it)."""
+    vote = max(obs.score, 1e-6)
+    if obs.head_height_m is None or obs.view_angle_deg > config.head_class_max_angle_deg:
+        return vote
+    if (obs.class_name == "hex_nut" and obs.head_height_m < config.nut_min_head_height_m) or (
+        obs.class_name == "hex_screw" and obs.head_height_m > config.screw_max_head_height_m
+    ):
+        return vote * config.head_class_factor
+    return vote
+
+
 class _Track:
-    def __init__(self, obs: Observation, weight: float) -> None:
+    def __init__(self, obs: Observation, weight: float, vote: float) -> None:
         self.obs = [obs]
         self.weights = [weight]
+        self.votes = [vote]  # class_vote of each observation
         self.views = {obs.view_id}
         self._sum = weight * np.asarray(obs.position_base_m, dtype=float)
         self._wsum = weight
@@ -187,13 +216,14 @@ class _Track:
 
     def leading_class(self) -> str:
         votes: dict[str, float] = {}
-        for o, w in zip(self.obs, self.weights, strict=True):
-            votes[o.class_name] = votes.get(o.class_name, 0.0) + w * max(o.score, 1e-6)
+        for o, w, v in zip(self.obs, self.weights, self.votes, strict=True):
+            votes[o.class_name] = votes.get(o.class_name, 0.0) + w * v
         return max(votes, key=lambda k: votes[k])
 
-    def add(self, obs: Observation, weight: float) -> None:
+    def add(self, obs: Observation, weight: float, vote: float) -> None:
         self.obs.append(obs)
         self.weights.append(weight)
+        self.votes.append(vote)
         self.views.add(obs.view_id)
         self._sum = self._sum + weight * np.asarray(obs.position_base_m, dtype=float)
         self._wsum += weight
@@ -221,10 +251,10 @@ def associate(observations: list[Observation], config: FusionConfig | None = Non
             if d < radius and d < best_d:
                 best, best_d = t, d
         if best < 0:
-            tracks.append(_Track(obs, weight))
+            tracks.append(_Track(obs, weight, class_vote(obs, cfg)))
             members.append([i])
         else:
-            tracks[best].add(obs, weight)
+            tracks[best].add(obs, weight, class_vote(obs, cfg))
             members[best].append(i)
     return _merge_oblique(observations, members, cfg)
 
@@ -421,7 +451,7 @@ def _fuse_up_to(
         position = (w[:, None] * np.array([o.position_base_m for o in obs])).sum(0) / w.sum()
         votes: dict[str, float] = {}
         for o, wi in zip(obs, w, strict=True):
-            votes[o.class_name] = votes.get(o.class_name, 0.0) + wi * max(o.score, 1e-6)
+            votes[o.class_name] = votes.get(o.class_name, 0.0) + wi * class_vote(o, cfg)
         cls = max(votes, key=lambda k: votes[k])
         share = votes[cls] / sum(votes.values())
         angles = [o.view_angle_deg for o in obs]

@@ -622,7 +622,8 @@ class PackMapper:
             screws = fuse(self.observations, self.config.fusion, self.view_records)
         else:
             # while scanning, keep single unreliable and weak sightings: they are what alignments and revisits are
-            # for; steep-only sightings are not (their aligned views see nothing: the part beside them is in the way)
+            # for; steep-only sightings are not (their aligned views see nothing: the part beside them is in the way).
+            # The head-height class vote is for the final map only: in the scan it moved alignments (pack 10000).
             cfg = replace(
                 self.config.fusion,
                 steep_only_max_view_angle_deg=self.config.fusion.max_view_angle_deg,
@@ -630,6 +631,7 @@ class PackMapper:
                 min_confidence=self.config.fusion.scan_min_confidence,
                 weak_mean_score=0.0,
                 final_duplicate_radius_m=0.0,
+                head_class_factor=1.0,
             )
             screws = fuse(self.observations, cfg)
         self.perception_ms["fusion"] += 1000 * (time.perf_counter() - t0)
