@@ -295,7 +295,6 @@ def fit_plane_ransac(
         normal, offset = solve_subset(subset_inliers)
         signed = None
     if scoring is not p:
-        signed = None  # those were the subset's
         inliers = np.abs(p @ best_normal - best_offset) < threshold
         solve = _MaskedPlaneSolver(cols, use_ray)
         for _ in range(_MAX_REFINE_ROUNDS):
