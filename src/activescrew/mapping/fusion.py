@@ -10,6 +10,7 @@ penalised), the class is voted, and the axis comes from the best-aligned plane f
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -58,7 +59,7 @@ class FusionConfig:
     min_confidence: float = 0.5  # final-map screws below this confidence are dropped (chosen on packs 11000-11007)
     scan_min_confidence: float = 0.35  # ...and while scanning, so that alignments and revisits can still confirm them
     # screws whose every box is unreliable (cut by the border, too long, or off the measured depth) need
-    # this many views: 1 keeps them all, 2 drops single sightings (the rule before this version); 3: heads
+    # this many views: 1 keeps them all, 2 drops single sightings; 3: heads
     # seen side-on above a flange's front face came back in 2 views (chosen on packs 11000-11019: 5 of
     # the truth double's 9 wrong entries and 2 of the network's 7 went, no matched screw), -
     min_views_all_unreliable: int = 3
@@ -70,11 +71,11 @@ class FusionConfig:
     miss_margin: float = 0.05  # a view "should have seen" a screw this far (image fraction) inside, -
     miss_max_angle_deg: float = 50.0  # ...from at most this angle off its axis, deg
     # ...and measured depth no nearer than this in front of it: a busbar 8-11 mm above a module cover
-    # hides the cover screws under it (10 mm until this version; chosen on packs 11000-11039), m
+    # hides the cover screws under it (at 10 mm a bar 8-10 mm up did not count; chosen on packs 11000-11039), m
     miss_occlusion_m: float = 0.005
     # ...and the view has no detection at all this close to it: above the association radius, below the
     # closest two screws of a pack (21 mm), so a neighbour's detection excuses no miss (chosen on packs
-    # 11000-11039: 3 of 14 wrong entries went at 8-20 mm, none of 2 587 matched screws; 25 mm before), m
+    # 11000-11039: 3 of 14 wrong entries went at 8-20 mm against 25, none of 2 587 matched screws), m
     miss_radius_m: float = 0.015
     # final-map screws of one class closer than this are one screw that association split in two (two
     # boxes of one view, or groups seeded with different classes); the one with the more certain position
@@ -201,6 +202,14 @@ def class_vote(obs: Observation, config: FusionConfig) -> float:
     return vote
 
 
+def _class_tally(obs: Sequence[Observation], weights: Sequence[float], votes: Sequence[float]) -> dict[str, float]:
+    """Per class, the sum of weight x class_vote over ``obs`` (the first class seen first)."""
+    tally: dict[str, float] = {}
+    for o, w, v in zip(obs, weights, votes, strict=True):
+        tally[o.class_name] = tally.get(o.class_name, 0.0) + w * v
+    return tally
+
+
 class _Track:
     def __init__(self, obs: Observation, weight: float, vote: float) -> None:
         self.obs = [obs]
@@ -215,9 +224,7 @@ class _Track:
         return self._sum / self._wsum
 
     def leading_class(self) -> str:
-        votes: dict[str, float] = {}
-        for o, w, v in zip(self.obs, self.weights, self.votes, strict=True):
-            votes[o.class_name] = votes.get(o.class_name, 0.0) + w * v
+        votes = _class_tally(self.obs, self.weights, self.votes)
         return max(votes, key=lambda k: votes[k])
 
     def add(self, obs: Observation, weight: float, vote: float) -> None:
@@ -449,9 +456,7 @@ def _fuse_up_to(
         obs = _consistent(support, cfg)  # position, class and axis from the consistent core
         w = _weights(obs, cfg)
         position = (w[:, None] * np.array([o.position_base_m for o in obs])).sum(0) / w.sum()
-        votes: dict[str, float] = {}
-        for o, wi in zip(obs, w, strict=True):
-            votes[o.class_name] = votes.get(o.class_name, 0.0) + wi * class_vote(o, cfg)
+        votes = _class_tally(obs, w.tolist(), [class_vote(o, cfg) for o in obs])
         cls = max(votes, key=lambda k: votes[k])
         share = votes[cls] / sum(votes.values())
         angles = [o.view_angle_deg for o in obs]
