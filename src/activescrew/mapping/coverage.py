@@ -35,15 +35,15 @@ class CoverageConfig:
     spacing_m: float = 0.01  # grid spacing of the surface samples, m
     # depth this much nearer than the surface = something in front: below a busbar's 8-11 mm above a
     # module cover, above a cover screw's head (up to 6 mm with its washer; taller heads are detected and
-    # detected_radius_m covers them; 12 mm until this version, which took busbars for the cover), m
+    # detected_radius_m covers them; 12 mm would take a busbar for the cover it hides), m
     occlusion_tolerance_m: float = 0.006
     # a capture sees a sample only this close to its normal: fusion maps heads seen well only this
-    # steeply (FusionConfig.steep_only_max_view_angle_deg; 60 until this version), deg
+    # steeply (FusionConfig.steep_only_max_view_angle_deg), deg
     max_view_angle_deg: float = 66.0
     image_margin: float = 0.03  # ...and this far (image fraction) inside the image
     detected_radius_m: float = 0.012  # samples this close to a detection count as observed (0 = off), m
     # look-past views: angles off the surface normal; the steepest just inside
-    # FusionConfig.steep_only_max_view_angle_deg (66; 25-60 until this version), deg
+    # FusionConfig.steep_only_max_view_angle_deg (66), deg
     tilts_deg: tuple[float, ...] = (25.0, 40.0, 50.0, 60.0, 65.0)
     azimuths: int = 8  # ...at this many directions around it
     standoff_m: float = 0.38  # ...at this distance from the hidden region's centre, m
