@@ -113,8 +113,9 @@ def test_masked_refit_equals_the_public_fit_on_the_same_points(use_ray):
 def test_noise_estimate_from_gated_residuals(sigma_mm):
     gate = 0.0015
     residuals = np.abs(np.random.default_rng(4).normal(0.0, sigma_mm / 1000, 200_000))
-    estimate = plane_module._sigma_from_truncated(residuals, gate)
+    estimate, within = plane_module._sigma_from_truncated(residuals, gate)
     assert estimate == pytest.approx(sigma_mm / 1000, rel=0.03)
+    np.testing.assert_array_equal(within, residuals < gate)
     inside = residuals[residuals < gate]
     ratio = np.sqrt(np.mean(inside**2)) / gate
     table = np.interp(ratio, plane_module._RATIO_TABLE, plane_module._SIGMA_TABLE) * gate
@@ -151,6 +152,38 @@ def test_bad_input_raises_plane_fit_error(points, message):
         fit_plane_ransac(points, seed=0)
     with pytest.raises(PlaneFitError, match=message):
         fit_plane_tls(points)
+
+
+@pytest.mark.parametrize("width_m", [0.0, 1e-9, 1e-4])
+def test_spread_bound_never_passes_what_the_eigenvalue_check_would_reject(width_m):
+    # a strip 1 m long and width_m wide, 0.5 m from the camera: collinear below about 1e-7 m of width
+    rng = np.random.default_rng(1)
+    t = rng.uniform(-0.5, 0.5, 400)
+    pts = np.column_stack([t, width_m * rng.uniform(-1, 1, 400), np.full(400, 0.5)])
+    centred = (pts - pts.mean(axis=0)).T
+    scatter = centred @ centred.T
+    eig = np.sqrt(np.clip(np.linalg.eigvalsh(scatter), 0, None))[::-1]
+    collinear = eig[1] <= 1e-7 * eig[0]
+    assert not (plane_module._spread_clearly_planar(scatter.tolist(), 0.5) and collinear)
+    if collinear:
+        with pytest.raises(PlaneFitError, match="collinear"):
+            fit_plane_ransac(pts, seed=0)
+    else:
+        assert fit_plane_ransac(pts, threshold=1e-3, seed=0).inliers.all()
+
+
+def test_spread_bound_passes_an_ordinary_patch():
+    pts, _ = plane_patch([0.3, 0.0, -1.0])
+    centred = (pts - pts.mean(axis=0)).T
+    assert plane_module._spread_clearly_planar((centred @ centred.T).tolist(), float(np.abs(pts).max()))
+
+
+def test_inlier_counts_reach_the_scoring_maximum():
+    # every scoring point an inlier: the count must reach 2048 exactly for the inlier limit to stop at once
+    pts, _ = plane_patch([0, 0, -1.0], size=90, sigma_scale=0.0)
+    assert len(pts) > plane_module._SCORING_POINTS
+    fit = fit_plane_ransac(pts, seed=0, inlier_limit=plane_module._SCORING_POINTS)
+    assert fit.iterations == 1 and fit.inliers.all()
 
 
 def test_threshold_too_tight_raises_instead_of_nan():

@@ -23,7 +23,7 @@ _HYPOTHESES_PER_BATCH = 64
 # second call costs more than the surplus hypotheses). Batching does not change the result: the
 # hypotheses are drawn from one stream and replayed in order.
 _FIRST_BATCH = 32
-_SCORING_POINTS = 2048
+_SCORING_POINTS = 2048  # at most 65535: RANSAC counts a hypothesis's inliers in a uint16
 _MAX_REFINE_ROUNDS = 20
 
 
@@ -81,6 +81,19 @@ def _check_spread(s: FloatArray | list[float], scale: float, n_points: int) -> N
         raise PlaneFitError(f"all {n_points} points are identical; a plane needs spread in two directions")
     if s[1] <= 1e-7 * s[0]:
         raise PlaneFitError(f"the {n_points} points are collinear; a plane needs spread in two directions")
+
+
+def _spread_clearly_planar(scatter: list[list[float]], scale: float) -> bool:
+    """True when the scatter matrix's eigenvalues are sure to pass ``_check_spread`` by a wide margin.
+
+    Bounds from the trace and the sum of the 2x2 principal minors, without an eigen-solve (~15 us):
+    with eigenvalues l0 >= l1 >= l2 >= 0, l0 <= trace <= 3 l0 and l1 / l0 >= minors / (3 trace^2).
+    """
+    (a, b, c), (_, d, e), (_, _, f) = scatter
+    trace = a + d + f
+    minors = (a * d - b * b) + (a * f - c * c) + (d * f - e * e)
+    # margins of 1e4 and 1e2 over _check_spread's limits (1e-14 and 1e-24 on the eigenvalues) cover the minors' rounding
+    return trace > 3e-22 * max(scale, 1.0) ** 2 and minors > 3e-10 * trace * trace
 
 
 def fit_plane_tls(points: ArrayLike) -> PlaneFit:
@@ -143,18 +156,17 @@ def _sample_planes(
     is the points' magnitude (m) that the degeneracy test is relative to.
     """
     idx = rng.integers(0, len(p), size=(count, sample_size))
-    subsets = p[idx]  # [H, n, 3]
+    subsets = p.take(idx, axis=0)  # [H, n, 3]
     planes = np.empty((count, 4))  # [H, 4]: normal, offset
     normals = planes[:, :3]
     if sample_size == 3:
-        p0, p1, p2 = subsets[:, 0], subsets[:, 1], subsets[:, 2]  # [H, 3] each
-        a = p1 - p0
-        b = p2 - p0
-        # a x b without np.cross's overhead
-        np.subtract(a[:, 1] * b[:, 2], a[:, 2] * b[:, 1], out=normals[:, 0])
-        np.subtract(a[:, 2] * b[:, 0], a[:, 0] * b[:, 2], out=normals[:, 1])
-        np.subtract(a[:, 0] * b[:, 1], a[:, 1] * b[:, 0], out=normals[:, 2])
-        centroids = (p0 + p1 + p2) / 3.0
+        edges = subsets[:, 1:] - subsets[:, :1]  # [H, 2, 3]: p1 - p0, p2 - p0
+        # a x b without np.cross's overhead: with the coordinates repeated (x y z x y), the slices 1:4
+        # and 2:5 are (y z x) and (z x y), so one product difference gives all three components
+        rolled = np.concatenate((edges, edges[:, :, :2]), axis=2)  # [H, 2, 5]
+        a, b = rolled[:, 0], rolled[:, 1]
+        np.subtract(a[:, 1:4] * b[:, 2:5], a[:, 2:5] * b[:, 1:4], out=normals)
+        centroids = subsets.sum(axis=1) / 3.0
     else:
         centroids = subsets.mean(axis=1)
         centred = subsets - centroids[:, None, :]
@@ -162,11 +174,13 @@ def _sample_planes(
         eigvals, eigvecs = np.linalg.eigh(cov)
         # second eigenvalue ~0 means the subset is collinear
         normals[:] = eigvecs[:, :, 0] * (eigvals[:, 1:2] > 1e-12 * np.maximum(eigvals[:, 2:3], 1e-300))
-    norms = np.linalg.norm(normals, axis=1)  # [H]
+    norms = np.sqrt((normals * normals).sum(axis=1))  # [H]: np.linalg.norm's sum, without its overhead
     valid = norms > 1e-10 * scale**2
     # divided, not multiplied by the reciprocal: the planes are those of the sequential algorithm to the bit
-    np.divide(normals, np.where(valid, norms, 1.0)[:, None], out=normals)
-    if not valid.all():
+    if valid.all():
+        np.divide(normals, norms[:, None], out=normals)
+    else:
+        np.divide(normals, np.where(valid, norms, 1.0)[:, None], out=normals)
         normals[~valid] = 0.0  # degenerate subsets get a zero normal
     np.einsum("hi,hi->h", normals, centroids, out=planes[:, 3])
     return planes, valid
@@ -179,7 +193,7 @@ def _required_iterations(inlier_ratio: float, probability: float, sample_size: i
         return 1.0
     if good <= 0.0:
         return np.inf
-    return float(np.log(1.0 - probability) / np.log(1.0 - good))
+    return math.log(1.0 - probability) / math.log(1.0 - good)
 
 
 def fit_plane_ransac(
@@ -218,7 +232,7 @@ def fit_plane_ransac(
     # Hypotheses are scored on a fixed random subset of at most _SCORING_POINTS points: the inlier
     # ratio that drives k is estimated as well from 2k points as from 6k, and the refinement below
     # uses every point.
-    scoring = p if len(p) <= _SCORING_POINTS else p[rng.choice(len(p), _SCORING_POINTS, replace=False)]
+    scoring = p if len(p) <= _SCORING_POINTS else p.take(rng.choice(len(p), _SCORING_POINTS, replace=False), axis=0)
     n_points = len(scoring)
     # [3, N] columns: reductions over a row of an [N, 3] array are several times slower
     scoring_cols = np.ascontiguousarray(scoring.T)
@@ -228,8 +242,10 @@ def fit_plane_ransac(
     scoring32[3] = -1.0
     scale = max(float(np.abs(scoring_cols).max()), 1e-9)
     centred = scoring_cols - (scoring_cols.sum(axis=1) / n_points)[:, None]
-    spread = [math.sqrt(max(e, 0.0)) for e in reversed(np.linalg.eigvalsh(centred @ centred.T).tolist())]
-    _check_spread(spread, scale, len(p))
+    scatter = centred @ centred.T  # [3, 3]
+    if not _spread_clearly_planar(scatter.tolist(), scale):
+        spread = [math.sqrt(max(e, 0.0)) for e in reversed(np.linalg.eigvalsh(scatter).tolist())]
+        _check_spread(spread, scale, len(p))
     best_count = -1
     best_normal = np.zeros(3)
     best_offset = 0.0
@@ -241,14 +257,17 @@ def fit_plane_ransac(
         planes, valid = _sample_planes(scoring, rng, batch, sample_size, scale)
         # float32 scoring halves memory traffic; distances of 1e-4 m at 1 m keep 3 significant digits
         offsets32 = planes.astype(np.float32) @ scoring32  # [H, N]: n . p - d
-        counts = np.count_nonzero(np.abs(offsets32, out=offsets32) < threshold, axis=1)
-        counts[~valid] = -1
+        close = np.abs(offsets32, out=offsets32) < threshold
+        # a uint16 sum is 3x faster than count_nonzero along rows, and exact: at most _SCORING_POINTS (2048)
+        counts_array = close.view(np.uint8).sum(axis=1, dtype=np.uint16).astype(np.intp)
+        counts_array[~valid] = -1
+        counts = counts_array.tolist()  # Python ints: the replay below indexes them one by one
         # Algorithm 1 evaluates one hypothesis per iteration: replay the batch in order so that
         # the iteration count and the stopping rule are those of the sequential algorithm.
         for h in range(batch):
             iterations += 1
             if counts[h] > best_count:
-                best_count = int(counts[h])
+                best_count = counts[h]
                 best_normal, best_offset = planes[h, :3], float(planes[h, 3])
                 required = _required_iterations(best_count / n_points, probability, sample_size)
             if (inlier_limit is not None and best_count >= inlier_limit) or iterations >= required:
@@ -281,15 +300,18 @@ def fit_plane_ransac(
     # (1 mm) would otherwise cut through a quantisation level and let the fit tilt itself.
     gate = _REFINE_GATE_FACTOR * threshold
     signed: FloatArray | None = None  # signed distances to the present plane, kept while it is current
+    settled: BoolArray | None = None  # the inliers of every point within the gate, once the set stops changing
     for _ in range(_MAX_REFINE_ROUNDS):
         signed = _signed_distances(scoring_cols, normal, offset)
         distances = np.abs(signed)
         # When the sensor noise is wider than the threshold, the inliers' residuals are a truncated
         # Gaussian; widen the gate to 2.5 sigma of the estimated noise so the fit is not starved.
-        sigma = _sigma_from_truncated(distances, gate)
-        gate = max(_REFINE_GATE_FACTOR * threshold, _GATE_SIGMAS * sigma)
-        new_inliers = distances < gate
+        sigma, within = _sigma_from_truncated(distances, gate)
+        new_gate = max(_REFINE_GATE_FACTOR * threshold, _GATE_SIGMAS * sigma)
+        new_inliers = within if new_gate == gate else distances < new_gate
+        gate = new_gate
         if _settled(new_inliers, subset_inliers):
+            settled = new_inliers if scoring is p else None
             break
         subset_inliers = new_inliers
         normal, offset = solve_subset(subset_inliers)
@@ -301,16 +323,17 @@ def fit_plane_ransac(
             signed = _signed_distances(cols, normal, offset)
             new_inliers = np.abs(signed) < gate
             if _settled(new_inliers, inliers):
+                settled = new_inliers
                 break
             inliers = new_inliers
             normal, offset = solve(inliers)
             signed = None
     if signed is None:
         signed = _signed_distances(cols, normal, offset)
-    final_inliers = np.abs(signed) < gate
+    final_inliers = np.abs(signed) < gate if settled is None else settled
     count = int(np.count_nonzero(final_inliers))
     weights = final_inliers.astype(np.float64) if count else np.ones(cols.shape[1])
-    centroid = (cols @ weights) / float(weights.sum())
+    centroid = (cols @ weights) / float(count or cols.shape[1])
     point = centroid - (float(centroid @ normal) - offset) * normal
     residuals = signed[final_inliers] if count else np.zeros(1)
     return PlaneFit(
@@ -324,8 +347,7 @@ def fit_plane_ransac(
 
 def _settled(new_inliers: BoolArray, inliers: BoolArray) -> bool:
     """The refinement stops: fewer than 3 inliers left, or the same inlier set as before."""
-    count = int(np.count_nonzero(new_inliers))
-    return count < 3 or (count == int(np.count_nonzero(inliers)) and bool(np.array_equal(new_inliers, inliers)))
+    return int(np.count_nonzero(new_inliers)) < 3 or not bool((new_inliers ^ inliers).any())
 
 
 def _signed_distances(cols: FloatArray, normal: FloatArray, offset: float) -> FloatArray:
@@ -399,26 +421,27 @@ _REFINE_GATE_FACTOR = 1.5
 _MAX_GATE_FACTOR = 4.0  # the gate never widens beyond this many thresholds
 
 
-def _sigma_from_truncated(abs_residuals: FloatArray, gate: float) -> float:
-    """Noise sigma of a zero-mean Gaussian from the residuals within +-gate of ``abs_residuals`` (moment inversion).
+def _sigma_from_truncated(abs_residuals: FloatArray, gate: float) -> tuple[float, BoolArray]:
+    """Noise sigma of a zero-mean Gaussian from the residuals within +-gate of ``abs_residuals`` (moment
+    inversion), and which residuals those are.
 
     The RMS of a Gaussian truncated at +-g grows with sigma toward g / sqrt(3) (uniform); the ratio
-    RMS / g is inverted through a table. Returns at most _MAX_GATE_FACTOR * gate / _GATE_SIGMAS.
+    RMS / g is inverted through a table. The sigma is at most _MAX_GATE_FACTOR * gate / _GATE_SIGMAS.
     """
-    inside = (abs_residuals < gate).astype(np.float64)
-    count = float(inside.sum())
+    inside = abs_residuals < gate
+    count = float(np.count_nonzero(inside))
     if count < 10:
-        return 0.0
-    ratio = math.sqrt(float((abs_residuals * abs_residuals) @ inside) / count) / gate
+        return 0.0, inside
+    ratio = math.sqrt(float((abs_residuals * abs_residuals) @ inside.astype(np.float64)) / count) / gate
     # _RATIO_TABLE is increasing in sigma / gate, so interpolation inverts it (np.interp's, by hand:
     # np.interp costs more than the rest of this function on one value)
     i = bisect.bisect_left(_RATIO_LIST, ratio)
     if i == 0:
-        return _SIGMA_LIST[0] * gate
+        return _SIGMA_LIST[0] * gate, inside
     if i == len(_RATIO_LIST):
-        return _SIGMA_LIST[-1] * gate
+        return _SIGMA_LIST[-1] * gate, inside
     r0, r1, s0, s1 = _RATIO_LIST[i - 1], _RATIO_LIST[i], _SIGMA_LIST[i - 1], _SIGMA_LIST[i]
-    return (s0 + (s1 - s0) * (ratio - r0) / (r1 - r0)) * gate
+    return (s0 + (s1 - s0) * (ratio - r0) / (r1 - r0)) * gate, inside
 
 
 def _truncated_rms_ratio(sigma_over_gate: float) -> float:
