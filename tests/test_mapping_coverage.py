@@ -74,7 +74,7 @@ def test_a_busbar_a_centimetre_above_the_cover_hides_it_but_a_detected_screw_doe
     under = under_plate(s)
     assert s.hidden[under].all()
     old = sample_surfaces([SURFACE], 0.01)
-    update_coverage(old, [view], CoverageConfig(occlusion_tolerance_m=0.012))  # the tolerance until this version
+    update_coverage(old, [view], CoverageConfig(occlusion_tolerance_m=0.012))  # the earlier, looser tolerance
     assert not old.hidden[under].any()
     # the samples around a detection count as observed: its head is what stood in front of them
     screw = np.array([0.0, 0.0, 0.004])
@@ -135,3 +135,39 @@ def test_bad_coverage_config_is_refused():
         CoverageConfig(spacing_m=0.0)
     with pytest.raises(ValueError, match="detected_radius_m"):
         CoverageConfig(detected_radius_m=-0.01)
+
+
+def test_predicted_visibility_equals_a_full_z_buffer():
+    """A sample is visible unless a cloud point in its z-buffer cell stands nearer by more than the tolerance."""
+    cfg = CoverageConfig()
+    rng = np.random.default_rng(7)
+    cloud = rng.uniform(-0.15, 0.15, (5000, 3)) * [1, 1, 0.3] + [0, 0, 0.03]
+    pts = rng.uniform(-0.12, 0.12, (400, 3)) * [1, 1, 0]
+    nrm = np.tile(UP, (400, 1))
+    for tilt in (0.0, 30.0, 55.0):
+        d = np.array([np.sin(np.radians(tilt)), 0.0, np.cos(np.radians(tilt))])
+        T = look_along(d, np.zeros(3), 0.38)
+        got = predicted_visible(T, K, pts, nrm, cloud, cfg)
+        # the reference: every cloud point in front of the camera and inside the image enters the buffer
+        Tinv = np.linalg.inv(T)
+        q = cloud @ Tinv[:3, :3].T + Tinv[:3, 3]
+        p = pts @ Tinv[:3, :3].T + Tinv[:3, 3]
+        cell = cfg.zbuffer_cell_px
+        gw = int(np.ceil(K.width / cell))
+        zbuf = {}
+        for x, y, z in q:
+            if z > 0.05:
+                u, v = K.fx * x / z + K.cx, K.fy * y / z + K.cy
+                if 0 <= u < K.width and 0 <= v < K.height:
+                    key = int(v // cell) * gw + int(u // cell)
+                    zbuf[key] = min(zbuf.get(key, np.inf), z)
+        expected = np.zeros(len(pts), bool)
+        for i, (x, y, z) in enumerate(p):
+            u, v = K.fx * x / z + K.cx, K.fy * y / z + K.cy
+            mu, mv = cfg.image_margin * K.width, cfg.image_margin * K.height
+            facing = -(nrm[i] @ T[:3, 2]) >= np.cos(np.radians(cfg.max_view_angle_deg))
+            if z > 0.1 and mu <= u <= K.width - 1 - mu and mv <= v <= K.height - 1 - mv and facing:
+                key = int(v // cell) * gw + int(u // cell)
+                expected[i] = zbuf.get(key, np.inf) >= z - cfg.occlusion_tolerance_m
+        assert 0 < expected.sum() < len(pts)
+        np.testing.assert_array_equal(got, expected)

@@ -395,3 +395,37 @@ def test_head_height_speaks_against_a_class_the_box_cannot_have():
 def test_head_class_options_are_checked(kwargs):
     with pytest.raises(ValueError, match="head"):
         FusionConfig(**kwargs)
+
+
+def test_the_miss_screen_keeps_every_view_that_sees_the_point():
+    """Negative evidence screens the views with one stacked projection; it may keep too many, never too few."""
+    from activescrew.mapping.fusion import _ViewGeometry
+
+    rng = np.random.default_rng(3)
+    views = [
+        ViewRecord(i, camera_over(rng.uniform(-0.2, 0.2, 3) * [1, 1, 0], rng.uniform(0, 60), rng.uniform(0.12, 1.6),
+                                  rng.uniform(0, 360)), K, np.zeros((2, 2), np.float32))
+        for i in range(40)
+    ]
+    geometry = _ViewGeometry(views)
+    margin = FusionConfig().miss_margin
+    kept_somewhere = 0
+    for point in rng.uniform(-0.3, 0.3, (300, 3)) * [1, 1, 0.2]:
+        screened = set(geometry.maybe_in_view(point, margin))
+        for i, view in enumerate(views):
+            p = transform_points(invert(view.T_base_camera), point)
+            u, v = K.fx * p[0] / p[2] + K.cx, K.fy * p[1] / p[2] + K.cy
+            inside = 0.15 < p[2] < 1.5 and margin * K.width <= u <= K.width - 1 - margin * K.width and (
+                margin * K.height <= v <= K.height - 1 - margin * K.height
+            )
+            if inside:
+                assert i in screened
+                kept_somewhere += 1
+    assert kept_somewhere > 100  # the scene does put points inside many views
+
+
+def test_view_angle_and_depth_are_those_of_the_pose():
+    o = obs([0.1, 0.0, 0.0], 1, tilt=30.0)
+    assert o.view_angle_deg == pytest.approx(30.0, abs=1e-9)
+    assert o.depth_m == pytest.approx(0.3, abs=1e-9)
+    assert o.view_angle_deg == o.view_angle_deg  # cached: the same value on every read

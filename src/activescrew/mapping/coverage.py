@@ -185,23 +185,34 @@ def predicted_visible(
 ) -> NDArray[np.bool_]:
     """[N] points this camera would see: in view and not behind a cloud point (coarse z-buffer)."""
     u, v, z, ok = _project(T_ref_camera, k, points, normals, cfg)
-    cell = cfg.zbuffer_cell_px
-    gw, gh = math.ceil(k.width / cell), math.ceil(k.height / cell)
-    zbuf = np.full(gw * gh, np.inf)
-    if len(cloud):
-        q = transform_points(invert(T_ref_camera), cloud)
-        front = q[:, 2] > 0.05
-        q = q[front]
-        cu = k.fx * q[:, 0] / q[:, 2] + k.cx
-        cv = k.fy * q[:, 1] / q[:, 2] + k.cy
-        inside = (cu >= 0) & (cu < k.width) & (cv >= 0) & (cv < k.height)
-        flat = (cv[inside] // cell).astype(int) * gw + (cu[inside] // cell).astype(int)
-        np.minimum.at(zbuf, flat, q[inside, 2])
     out = np.zeros(len(points), bool)
     idx = np.flatnonzero(ok)
-    if len(idx):
-        flat = (v[idx] // cell).astype(int) * gw + (u[idx] // cell).astype(int)
-        out[idx] = zbuf[flat] >= z[idx] - cfg.occlusion_tolerance_m
+    if not len(idx):
+        return out
+    cell = cfg.zbuffer_cell_px
+    gw, gh = math.ceil(k.width / cell), math.ceil(k.height / cell)
+    query = (v[idx] // cell).astype(int) * gw + (u[idx] // cell).astype(int)  # the points' z-buffer cells
+    zbuf = np.full(gw * gh, np.inf)
+    if len(cloud):
+        T = invert(T_ref_camera)
+        q = cloud @ T[:3, :3].T  # [M, 3], as transform_points, with the translation added in place
+        q += T[:3, 3]
+        qx, qy, qz = q.T  # [M] each
+        # masks on the columns, not rows taken out of [M, 3]: selecting rows copies them, 5x slower here
+        front = qz > 0.05
+        safe = np.where(front, qz, 1.0)
+        cu = k.fx * qx / safe + k.cx
+        cv = k.fy * qy / safe + k.cy
+        inside = front & (cu >= 0) & (cu < k.width) & (cv >= 0) & (cv < k.height)
+        # u, v >= 0 here, so truncating first and dividing as integers gives floor(u / cell), as u // cell
+        # does on the floats (3x slower)
+        flat = (cv[inside].astype(np.intp) // cell) * gw + cu[inside].astype(np.intp) // cell
+        # only the points' cells are read: the z-buffer is filled there alone (np.minimum.at is ~60 ns a point)
+        wanted = np.zeros(gw * gh, bool)
+        wanted[query] = True
+        keep = wanted[flat]
+        np.minimum.at(zbuf, flat[keep], qz[inside][keep])
+    out[idx] = zbuf[query] >= z[idx] - cfg.occlusion_tolerance_m
     return out
 
 

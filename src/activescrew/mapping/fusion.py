@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -137,12 +138,13 @@ class Observation:
     intrinsics: Intrinsics | None = None  # of the view, to project other estimates into the box
     head_height_m: float | None = None  # raised part above the local plane, m; None: no depth on it
 
-    @property
+    # Cached: fusion asks for both many times per observation, and the fields never change (frozen).
+    @cached_property
     def view_angle_deg(self) -> float:
         """Angle between the optical axis and -axis (0 = aligned, CONVENTIONS.md), deg."""
         return math.degrees(angle_between(self.T_base_camera[:3, 2], -np.asarray(self.axis_base)))
 
-    @property
+    @cached_property
     def depth_m(self) -> float:
         """Camera z of the screw, m."""
         return float(transform_points(invert(self.T_base_camera), self.position_base_m)[2])
@@ -218,14 +220,13 @@ class _Track:
         self.views = {obs.view_id}
         self._sum = weight * np.asarray(obs.position_base_m, dtype=float)
         self._wsum = weight
+        self._update()
 
-    @property
-    def position(self) -> FloatArray:
-        return self._sum / self._wsum
-
-    def leading_class(self) -> str:
+    def _update(self) -> None:
+        # association asks every track for both once per observation: keep them, they change only in add()
+        self.position: FloatArray = self._sum / self._wsum
         votes = _class_tally(self.obs, self.weights, self.votes)
-        return max(votes, key=lambda k: votes[k])
+        self.leading_class = max(votes, key=lambda k: votes[k])
 
     def add(self, obs: Observation, weight: float, vote: float) -> None:
         self.obs.append(obs)
@@ -234,6 +235,7 @@ class _Track:
         self.views.add(obs.view_id)
         self._sum = self._sum + weight * np.asarray(obs.position_base_m, dtype=float)
         self._wsum += weight
+        self._update()
 
 
 def associate(observations: list[Observation], config: FusionConfig | None = None) -> list[list[int]]:
@@ -243,15 +245,22 @@ def associate(observations: list[Observation], config: FusionConfig | None = Non
     order = sorted(range(len(observations)), key=lambda i: sigmas[i])
     tracks: list[_Track] = []
     members: list[list[int]] = []
+    positions = np.empty((len(observations), 3))  # [T, 3] the tracks' positions, rows 0..len(tracks)-1
+    # Tracks farther than every radius are never chosen: a vectorised distance screens them out, and the
+    # rest are decided on the exact distance as before (the screen's margin covers its rounding).
+    screen_m = max(cfg.same_view_duplicate_radius_m, cfg.associate_radius_m, cfg.associate_radius_other_class_m)
+    screen_m = screen_m * (1.0 + 1e-9) + 1e-12
     for i in order:
         obs = observations[i]
         weight = 1.0 / sigmas[i] ** 2
         best, best_d = -1, math.inf
-        for t, track in enumerate(tracks):
+        offsets = positions[: len(tracks)] - obs.position_base_m  # [T, 3]
+        for t in np.flatnonzero(np.sqrt((offsets * offsets).sum(axis=1)) < screen_m).tolist():
+            track = tracks[t]
             d = float(np.linalg.norm(track.position - obs.position_base_m))
             if obs.view_id in track.views:
                 radius = cfg.same_view_duplicate_radius_m  # otherwise one view never sees a screw twice
-            elif track.leading_class() == obs.class_name:
+            elif track.leading_class == obs.class_name:
                 radius = cfg.associate_radius_m
             else:
                 radius = cfg.associate_radius_other_class_m
@@ -260,9 +269,11 @@ def associate(observations: list[Observation], config: FusionConfig | None = Non
         if best < 0:
             tracks.append(_Track(obs, weight, class_vote(obs, cfg)))
             members.append([i])
+            best = len(tracks) - 1
         else:
             tracks[best].add(obs, weight, class_vote(obs, cfg))
             members[best].append(i)
+        positions[best] = tracks[best].position
     return _merge_oblique(observations, members, cfg)
 
 
@@ -327,17 +338,54 @@ def _merge_oblique(
     return [g for g, keep in zip(groups, alive, strict=True) if keep]
 
 
+class _ViewGeometry:
+    """The views of negative evidence with their inverse poses and, stacked, what screens them quickly."""
+
+    def __init__(self, views: list[ViewRecord]) -> None:
+        self.views = views
+        self.T_camera_base = [invert(v.T_base_camera) for v in views]
+        T = np.array(self.T_camera_base).reshape(-1, 4, 4)  # [V, 4, 4]
+        self.rotations, self.translations = T[:, :3, :3], T[:, :3, 3]
+        k = [v.intrinsics for v in views]
+        self.fx, self.fy = np.array([i.fx for i in k]), np.array([i.fy for i in k])
+        self.cx, self.cy = np.array([i.cx for i in k]), np.array([i.cy for i in k])
+        self.width, self.height = np.array([i.width for i in k], float), np.array([i.height for i in k], float)
+
+    def maybe_in_view(self, position: FloatArray, margin: float) -> list[int]:
+        """Indices of the views that may see ``position`` (base frame, m) in front of them and inside the
+        image by ``margin`` (image fraction): a screen with 1 px and 1 mm to spare, decided exactly later."""
+        p = self.rotations @ position + self.translations  # [V, 3]
+        z = p[:, 2]
+        safe = np.where(z > 0.1, z, 1.0)
+        u, v = self.fx * p[:, 0] / safe + self.cx, self.fy * p[:, 1] / safe + self.cy
+        mu, mv = margin * self.width - 1.0, margin * self.height - 1.0
+        ok = (z > 0.149) & (z < 1.501) & (u >= mu) & (u <= self.width - mu) & (v >= mv) & (v <= self.height - mv)
+        return np.flatnonzero(ok).tolist()
+
+
 def _misses(
     position: FloatArray,
     axis: FloatArray,
     seen_views: set[int],
-    views: list[ViewRecord],
+    geometry: _ViewGeometry,
     cfg: FusionConfig,
     detected_near: dict[int, FloatArray],
 ) -> int:
+    """Views that should have detected a screw at ``position`` (base frame, m) and did not."""
     count = 0
-    for view in views:
+    for i in geometry.maybe_in_view(position, cfg.miss_margin):
+        view = geometry.views[i]
         if view.view_id in seen_views:
+            continue
+        k = view.intrinsics
+        p = transform_points(geometry.T_camera_base[i], position)
+        if not 0.15 < p[2] < 1.5:
+            continue
+        u, v = k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy
+        mu, mv = cfg.miss_margin * k.width, cfg.miss_margin * k.height
+        if not (mu <= u <= k.width - 1 - mu and mv <= v <= k.height - 1 - mv):
+            continue
+        if math.degrees(angle_between(view.T_base_camera[:3, 2], -axis)) > cfg.miss_max_angle_deg:
             continue
         near = detected_near.get(view.view_id)
         if (
@@ -346,16 +394,6 @@ def _misses(
             and float(np.min(np.linalg.norm(near - position, axis=1))) < (cfg.miss_radius_m)
         ):
             continue  # that view detected something here; association, not detection, split them
-        k = view.intrinsics
-        p = transform_points(invert(view.T_base_camera), position)
-        if not 0.15 < p[2] < 1.5:
-            continue
-        if math.degrees(angle_between(view.T_base_camera[:3, 2], -axis)) > cfg.miss_max_angle_deg:
-            continue
-        u, v = k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy
-        mu, mv = cfg.miss_margin * k.width, cfg.miss_margin * k.height
-        if not (mu <= u <= k.width - 1 - mu and mv <= v <= k.height - 1 - mv):
-            continue
         s = view.depth_stride
         r, c = int(round(v)) // s, int(round(u)) // s
         patch = np.asarray(view.depth_m[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2], dtype=float)
@@ -451,6 +489,7 @@ def _fuse_up_to(
     for o in observations:
         per_view.setdefault(o.view_id, []).append(np.asarray(o.position_base_m, dtype=float))
     detected_near = {k: np.array(v) for k, v in per_view.items()}
+    geometry = _ViewGeometry(views or [])
     for group in associate(observations, cfg):
         support = [observations[i] for i in group]
         obs = _consistent(support, cfg)  # position, class and axis from the consistent core
@@ -471,7 +510,7 @@ def _fuse_up_to(
             np.prod([1.0 - min(max(o.score, 0.0), 1.0) for o in support if o.class_name == cls])
         )
         seen = {o.view_id for o in support}
-        misses = _misses(position, axis, seen, views, cfg, detected_near) if views else 0
+        misses = _misses(position, axis, seen, geometry, cfg, detected_near) if views else 0
         # one pseudo-hit: a single miss (hidden behind a thin part) does not halve the confidence
         confidence = share * noisy_or * (len(seen) + 1) / (len(seen) + 1 + misses)
         if confidence < cfg.min_confidence:
