@@ -428,4 +428,3 @@ def test_view_angle_and_depth_are_those_of_the_pose():
     o = obs([0.1, 0.0, 0.0], 1, tilt=30.0)
     assert o.view_angle_deg == pytest.approx(30.0, abs=1e-9)
     assert o.depth_m == pytest.approx(0.3, abs=1e-9)
-    assert o.view_angle_deg == o.view_angle_deg  # cached: the same value on every read
