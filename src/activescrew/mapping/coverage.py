@@ -194,10 +194,7 @@ def predicted_visible(
     query = (v[idx] // cell).astype(int) * gw + (u[idx] // cell).astype(int)  # the points' z-buffer cells
     zbuf = np.full(gw * gh, np.inf)
     if len(cloud):
-        T = invert(T_ref_camera)
-        q = cloud @ T[:3, :3].T  # [M, 3], as transform_points, with the translation added in place
-        q += T[:3, 3]
-        qx, qy, qz = q.T  # [M] each
+        qx, qy, qz = transform_points(invert(T_ref_camera), cloud).T  # [M] each
         # masks on the columns, not rows taken out of [M, 3]: selecting rows copies them, 5x slower here
         front = qz > 0.05
         safe = np.where(front, qz, 1.0)

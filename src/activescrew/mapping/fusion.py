@@ -343,9 +343,8 @@ class _ViewGeometry:
 
     def __init__(self, views: list[ViewRecord]) -> None:
         self.views = views
-        self.T_camera_base = [invert(v.T_base_camera) for v in views]
-        T = np.array(self.T_camera_base).reshape(-1, 4, 4)  # [V, 4, 4]
-        self.rotations, self.translations = T[:, :3, :3], T[:, :3, 3]
+        self.T_camera_base = np.array([invert(v.T_base_camera) for v in views]).reshape(-1, 4, 4)  # [V, 4, 4]
+        self.rotations, self.translations = self.T_camera_base[:, :3, :3], self.T_camera_base[:, :3, 3]
         k = [v.intrinsics for v in views]
         self.fx, self.fy = np.array([i.fx for i in k]), np.array([i.fy for i in k])
         self.cx, self.cy = np.array([i.cx for i in k]), np.array([i.cy for i in k])
