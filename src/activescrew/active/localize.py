@@ -128,3 +128,128 @@ def fit_screw(
     # a ray grazing the surface has no stable intersection; fall back to the plane's point
     top = plane.point.copy() if abs(along) < 1e-6 else ray * (plane.offset_m + head_height) / along
     return ScrewFit(seg, points, plane, top, head_height, int(heights.size))
+
+
+# Box edges in xyxy order: left, top, right, bottom.
+BOX_EDGES = ("left", "top", "right", "bottom")
+
+
+def occluded_edges(
+    depth_m: NDArray[np.floating],
+    box_xyxy: ArrayLike,
+    intrinsics: Intrinsics,
+    plane: PlaneFit,
+    head_height_m: float,
+    strip_px: int = 3,
+    above_head_m: float = 0.0015,
+    min_fraction: float = 0.3,
+    border_px: float = 2.0,
+    min_depth_m: float = 0.1,
+) -> tuple[bool, bool, bool, bool]:
+    """Which box edges (left, top, right, bottom) may cut the head short: the image border lies within
+    ``border_px`` (px), or at least ``min_fraction`` of the valid depth in the ``strip_px`` wide strip just
+    outside the edge stands more than ``above_head_m`` (m) above the head's top (``head_height_m`` over
+    ``plane``, camera frame) or has no depth: a part in front of the head hides the rest of it there (dark
+    cables and the edges of parts in front often have no depth)."""
+    x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=float).reshape(4)
+    w_img, h_img = intrinsics.width, intrinsics.height
+    c0, c1 = int(max(np.floor(x1), 0)), int(min(np.ceil(x2), w_img))
+    r0, r1 = int(max(np.floor(y1), 0)), int(min(np.ceil(y2), h_img))
+    strips = (
+        (r0, r1, c0 - strip_px, c0),
+        (r0 - strip_px, r0, c0, c1),
+        (r0, r1, c1, c1 + strip_px),
+        (r1, r1 + strip_px, c0, c1),
+    )
+    at_border = (x1 <= border_px, y1 <= border_px, x2 >= w_img - border_px, y2 >= h_img - border_px)
+    d = np.asarray(depth_m, dtype=float)
+    cut = []
+    for (ra, rb, ca, cb), border in zip(strips, at_border, strict=True):
+        ra, rb, ca, cb = max(ra, 0), min(rb, h_img), max(ca, 0), min(cb, w_img)
+        if border or ra >= rb or ca >= cb:
+            cut.append(True)
+            continue
+        rows, cols = np.mgrid[ra:rb, ca:cb]
+        z = d[ra:rb, ca:cb]
+        ok = np.isfinite(z) & (z >= min_depth_m)
+        points = deproject(cols[ok], rows[ok], z[ok], intrinsics)
+        high = int(np.count_nonzero(plane.distances(points) > head_height_m + above_head_m))
+        cut.append(high + int(np.count_nonzero(~ok)) >= min_fraction * z.size)
+    return cut[0], cut[1], cut[2], cut[3]
+
+
+def _cylinder_box(
+    base_centre: FloatArray, normal: FloatArray, e1: FloatArray, e2: FloatArray, radius_m: float,
+    height_m: float, intrinsics: Intrinsics, rim: NDArray[np.float64],
+) -> FloatArray:
+    """xyxy box (edge coordinates, px) of a cylinder standing on ``base_centre`` along ``normal`` (camera frame, m)."""
+    ring = radius_m * (np.cos(rim)[:, None] * e1 + np.sin(rim)[:, None] * e2)  # [R, 3]
+    points = np.vstack([base_centre + ring, base_centre + height_m * normal + ring])  # [2R, 3]
+    z = np.maximum(points[:, 2], 1e-6)
+    u = intrinsics.fx * points[:, 0] / z + intrinsics.cx + 0.5
+    v = intrinsics.fy * points[:, 1] / z + intrinsics.cy + 0.5
+    return np.array([u.min(), v.min(), u.max(), v.max()])
+
+
+def occluded_top_centre(
+    box_xyxy: ArrayLike,
+    cut: tuple[bool, bool, bool, bool],
+    plane: PlaneFit,
+    head_height_m: float,
+    start_top_m: ArrayLike,
+    intrinsics: Intrinsics,
+    radius_prior_m: tuple[float, float] = (0.006, 0.003),
+    radius_range_m: tuple[float, float] = (0.0025, 0.012),
+    iterations: int = 20,
+    max_shift_m: float = 0.015,
+) -> FloatArray | None:
+    """Top centre (camera frame, m) of a head whose box is cut short on the ``cut`` edges, or None.
+
+    The head is taken as a cylinder of unknown radius standing on ``plane`` (``head_height_m`` tall):
+    its base centre and radius are fitted so that its projected box meets the edges that are not cut
+    and reaches at least as far as those that are, with a weak prior on the radius (mean, sigma; m).
+    None when fewer than two edges are left to fit, or when no edge is cut (the box centre is then the
+    better estimate: ``fit_screw``), or when the fit would move the head more than ``max_shift_m`` (m)
+    from ``start_top_m`` (more than a head's width: the fit found nothing).
+    """
+    if not any(cut) or sum(not c for c in cut) < 2:
+        return None
+    box = np.asarray(box_xyxy, dtype=float).reshape(4)
+    n = np.asarray(plane.normal, dtype=float)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    start = np.asarray(start_top_m, dtype=float).reshape(3) - head_height_m * n
+    start = start - (float(n @ start) - plane.offset_m) * n  # onto the plane
+    rim = np.linspace(0.0, 2 * np.pi, 24, endpoint=False)
+    lo, hi = radius_range_m
+    sign = np.array([1.0, 1.0, -1.0, -1.0])  # a cut min edge may lie further left/up, a cut max edge further right/down
+
+    def residuals(x: FloatArray) -> FloatArray:
+        centre = start + x[0] * e1 + x[1] * e2
+        if centre[2] <= 1e-3:
+            return np.full(5, 1e3)
+        proj = _cylinder_box(centre, n, e1, e2, float(np.clip(x[2], lo, hi)), head_height_m, intrinsics, rim)
+        r = proj - box
+        for k in range(4):
+            if cut[k]:
+                r[k] = max(0.0, sign[k] * r[k])  # only a projected edge inside the cut one is wrong
+        prior = (x[2] - radius_prior_m[0]) / radius_prior_m[1]
+        return np.append(r, prior)
+
+    x = np.array([0.0, 0.0, radius_prior_m[0]])
+    step = 1e-4
+    for _ in range(iterations):
+        r = residuals(x)
+        jac = np.column_stack([(residuals(x + step * np.eye(3)[i]) - r) / step for i in range(3)])  # [5, 3]
+        lhs = jac.T @ jac + 1e-6 * np.eye(3)
+        dx = np.linalg.solve(lhs, -jac.T @ r)
+        x = x + dx
+        x[2] = float(np.clip(x[2], lo, hi))
+        if np.linalg.norm(dx[:2]) < 1e-6:
+            break
+    if not np.all(np.isfinite(x)) or float(np.linalg.norm(x[:2])) > max_shift_m:
+        return None
+    centre = start + x[0] * e1 + x[1] * e2
+    return np.asarray(centre + head_height_m * n, dtype=float)

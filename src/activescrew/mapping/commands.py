@@ -38,6 +38,9 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
                         help="after the scan, at most N views past cables and busbars at surface parts no view "
                              f"has seen (default {look_past_default}; 0 = off, a shorter cycle; "
                              "docs/mapping.md has what they gain and cost)")
+    parser.add_argument("--no-occluded-box-fit", action="store_true",
+                        help="place every head by its box centre, also where a part in front cuts the box short "
+                             "(default: such heads are placed by the box edges left uncut)")
     parser.add_argument("--json", dest="json_out", help="write map.json here")
     parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder")
 
@@ -101,7 +104,11 @@ def run_map(args: argparse.Namespace) -> int:
 
     if args.look_past_views < 0:
         raise SystemExit(f"--look-past-views must be >= 0, got {args.look_past_views}")
-    config = MapConfig(revisit=not args.no_revisit, look_past_views=args.look_past_views)
+    config = MapConfig(
+        revisit=not args.no_revisit,
+        look_past_views=args.look_past_views,
+        occluded_box_fit=not args.no_occluded_box_fit,
+    )
     config = replace(config, loop=replace(config.loop, refine_boxes=not args.no_box_refinement))
     if args.sim:
         return _run_sim(args, config)

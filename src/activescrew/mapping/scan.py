@@ -26,6 +26,8 @@ from activescrew.active.localize import (
     box_centre_ray,
     box_depth_m,
     fit_screw,
+    occluded_edges,
+    occluded_top_centre,
     plausible_head_height,
 )
 from activescrew.active.loop import ActiveScrewDetector, BoxRefiner, ScrewDetector, as_detections
@@ -79,6 +81,10 @@ class MapConfig:
     max_alignments: int = 300  # active-loop runs at most (scan and revisits together)
     border_px: float = 2.0  # boxes this close to the image border are truncated (weighted down), px
     box_centre_height: float = 0.5  # the box centre images the axis at this fraction of the head, -
+    # a box cut short by a part in front of the head (or the image border) places the head by its other
+    # edges: a cylinder fitted to them (active.localize.occluded_top_centre), not by the box centre
+    occluded_box_fit: bool = True
+    occluded_head_height_m: float = 0.004  # ...for a head without depth on it, this tall, m
     max_box_aspect: float = 1.6  # boxes longer than this / cos(view angle) are partly hidden, -
     depth_check_m: float = 0.010  # estimates this far from the depth inside their box are unreliable, m
     # a box whose raised part (head height above the local plane) is lower than this is a print, a
@@ -552,6 +558,15 @@ class PackMapper:
         cos_view = abs(float(np.dot(T_base_camera[:3, 2], axis_base)))
         return max(w, h) / max(min(w, h), 1.0) > self.config.max_box_aspect / max(cos_view, 0.3)
 
+    def _occluded_top(self, frame: RGBDFrame, box: Any, fit: Any, top: FloatArray) -> FloatArray | None:
+        """The fit to the edges a part in front of the head leaves uncut (camera frame, m), or None."""
+        height = fit.head_height_m if fit.head_height_points else self.config.occluded_head_height_m
+        cut = occluded_edges(
+            frame.depth_m, box, frame.intrinsics, fit.plane, height,
+            border_px=self.config.border_px, min_depth_m=self.config.loop.min_depth_m,
+        )
+        return occluded_top_centre(box, cut, fit.plane, height, top, frame.intrinsics)
+
     def _implausible_height(self, head_height_m: float, points: int) -> bool:
         """A raised part too flat or too tall for a fastener (only judged where depth covers the head)."""
         limits = (self.config.min_head_height_m, self.config.max_head_height_m)
@@ -593,6 +608,9 @@ class PackMapper:
             if fit is None or self._implausible_height(fit.head_height_m, fit.head_height_points):
                 continue
             top = oblique_top_centre(fit, box, frame.intrinsics, self.config.box_centre_height)
+            placed = self._occluded_top(frame, box, fit, top) if self.config.occluded_box_fit else None
+            if placed is not None:
+                top = placed
             self.observations.append(
                 Observation(
                     position_base_m=transform_points(self.T_ref_base @ T, top),
