@@ -182,3 +182,8 @@ def test_a_fit_that_runs_off_is_refused():
     assert occluded_top_centre(box, (False, True, False, False), plane, 0.004, far, K) is None
     near = occluded_top_centre(box, (False, True, False, False), plane, 0.004, top + 0.003 * plane_axes(plane)[0], K)
     assert near is not None and np.linalg.norm(near - top) < 0.001
+
+
+def test_a_head_height_that_cannot_be_is_refused():
+    with pytest.raises(ValueError, match="occluded_head_height_m"):
+        MapConfig(occluded_head_height_m=0.0)

@@ -147,10 +147,11 @@ def occluded_edges(
     min_depth_m: float = 0.1,
 ) -> tuple[bool, bool, bool, bool]:
     """Which box edges (left, top, right, bottom) may cut the head short: the image border lies within
-    ``border_px`` (px), or at least ``min_fraction`` of the valid depth in the ``strip_px`` wide strip just
-    outside the edge stands more than ``above_head_m`` (m) above the head's top (``head_height_m`` over
-    ``plane``, camera frame) or has no depth: a part in front of the head hides the rest of it there (dark
-    cables and the edges of parts in front often have no depth)."""
+    ``border_px`` (px), or at least ``min_fraction`` of the pixels of the ``strip_px`` wide strip just
+    outside the edge stand more than ``above_head_m`` (m) above the head's top (``head_height_m`` over
+    ``plane``, camera frame) or have no depth (closer than ``min_depth_m``, m, counts as none). A part in
+    front of the head hides the rest of it there; dark cables and the edges of parts in front often
+    have no depth."""
     x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=float).reshape(4)
     w_img, h_img = intrinsics.width, intrinsics.height
     c0, c1 = int(max(np.floor(x1), 0)), int(min(np.ceil(x2), w_img))

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from activescrew.active.config import ActiveLoopConfig
 from activescrew.active.localize import (
     FASTENER_HEAD_HEIGHT_RANGE_M,
+    ScrewFit,
     TooFewPoints,
     box_centre_ray,
     box_depth_m,
@@ -113,6 +114,8 @@ class MapConfig:
                 "MapConfig: cluster_radius_m, max_alignments, look_past_views must be >= 0 and depth_stride, "
                 "retrace_chunk_steps >= 1"
             )
+        if self.occluded_head_height_m <= 0:
+            raise ValueError(f"MapConfig: occluded_head_height_m must be > 0, got {self.occluded_head_height_m}")
 
 
 def oblique_top_centre(fit: Any, box: Any, intrinsics: Any, centre_height: float) -> FloatArray:
@@ -558,7 +561,7 @@ class PackMapper:
         cos_view = abs(float(np.dot(T_base_camera[:3, 2], axis_base)))
         return max(w, h) / max(min(w, h), 1.0) > self.config.max_box_aspect / max(cos_view, 0.3)
 
-    def _occluded_top(self, frame: RGBDFrame, box: Any, fit: Any, top: FloatArray) -> FloatArray | None:
+    def _occluded_top(self, frame: RGBDFrame, box: Any, fit: ScrewFit, top: FloatArray) -> FloatArray | None:
         """The fit to the edges a part in front of the head leaves uncut (camera frame, m), or None."""
         height = fit.head_height_m if fit.head_height_points else self.config.occluded_head_height_m
         cut = occluded_edges(
