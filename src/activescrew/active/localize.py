@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from activescrew.geometry.camera import Intrinsics, box_point_to_pixel, deproject, depth_to_points
+from activescrew.geometry.camera import Intrinsics, box_point_to_pixel, deproject, depth_to_points, project
 from activescrew.geometry.plane import PlaneFit, PlaneFitError, fit_plane_ransac
 from activescrew.geometry.transforms import angle_between
 from activescrew.perception.segment import ScrewSegmentation, segment_screw
@@ -186,10 +186,9 @@ def _cylinder_box(
     """xyxy box (edge coordinates, px) of a cylinder standing on ``base_centre`` along ``normal`` (camera frame, m)."""
     ring = radius_m * (np.cos(rim)[:, None] * e1 + np.sin(rim)[:, None] * e2)  # [R, 3]
     points = np.vstack([base_centre + ring, base_centre + height_m * normal + ring])  # [2R, 3]
-    z = np.maximum(points[:, 2], 1e-6)
-    u = intrinsics.fx * points[:, 0] / z + intrinsics.cx + 0.5
-    v = intrinsics.fy * points[:, 1] / z + intrinsics.cy + 0.5
-    return np.array([u.min(), v.min(), u.max(), v.max()])
+    points[:, 2] = np.maximum(points[:, 2], 1e-6)  # a fit wandering behind the camera stays projectable
+    uv = project(points, intrinsics) + 0.5  # pixel centres to box edge coordinates (CONVENTIONS.md)
+    return np.concatenate([uv.min(axis=0), uv.max(axis=0)])
 
 
 def occluded_top_centre(
