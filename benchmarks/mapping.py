@@ -29,7 +29,7 @@ TARGETS = {"recall": 0.99, "precision": 0.99, "median_position_error_mm": 1.5, "
 
 def run_pack(
     seed: int, weights: str | None, conf: float, look_past_views: int, refiner: Any, flip_tta: bool = False,
-    box_from_view: bool = False, occluded_box_fit: bool = True,
+    box_from_view: bool = False, occluded_box_fit: bool = True, plane_behind: bool = True,
 ) -> dict[str, Any]:
     from activescrew.mapping.scan import MapConfig
     from activescrew.mapping.simulation import map_simulated_pack, score_map, screws_in_sight
@@ -53,7 +53,8 @@ def run_pack(
             extent = sim_overview_extent(cell)
             patches = patches_from_box(extent.lo_m, extent.hi_m)
         result, truth = map_simulated_pack(
-            cell, detector, MapConfig(look_past_views=look_past_views, occluded_box_fit=occluded_box_fit),
+            cell, detector, MapConfig(look_past_views=look_past_views, occluded_box_fit=occluded_box_fit,
+                                     plane_behind=plane_behind),
             box_refiner=refiner, patches=patches,
         )
         wall_s = time.perf_counter() - t0
@@ -98,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-occluded-box-fit", action="store_true",
                         help="place every head by its box centre (map default: boxes cut short by a part in "
                              "front place the head by their uncut edges)")
+    parser.add_argument("--no-plane-behind", action="store_true",
+                        help="keep the first background plane where the head's depth lies under it (map "
+                             "default: such heads are placed on a plane fitted behind it)")
     parser.add_argument("--json", dest="json_out", help="write the rows and the summary here")
     args = parser.parse_args(argv)
     if args.threads is not None and args.threads < 1:
@@ -121,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(args.packs):
         row = run_pack(
             args.first_seed + i, args.weights, args.conf, args.look_past_views, refiner, args.flip_tta,
-            args.pack_box_from_view, not args.no_occluded_box_fit,
+            args.pack_box_from_view, not args.no_occluded_box_fit, not args.no_plane_behind,
         )
         rows.append(row)
         print(
@@ -134,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         f"look-past views <= {args.look_past_views}, aligned-view boxes: {refiner_label}, planned over "
         f"{'the box measured from an overview frame' if args.pack_box_from_view else 'the true surfaces'}, "
         f"cut boxes placed {'by their centre' if args.no_occluded_box_fit else 'by their uncut edges'}, "
+        f"heads under their first plane {'left there' if args.no_plane_behind else 'placed on the plane behind'}, "
         f"{torch.get_num_threads()} torch threads\n"
     )
     print(
@@ -199,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json_out:
         Path(args.json_out).write_text(
             json.dumps({"detector": label, "box_refiner": refiner_label, "torch_threads": torch.get_num_threads(),
-                        "occluded_box_fit": not args.no_occluded_box_fit, "rows": rows, "summary": summary}, indent=1)
+                        "occluded_box_fit": not args.no_occluded_box_fit,
+                        "plane_behind": not args.no_plane_behind, "rows": rows, "summary": summary}, indent=1)
         )
     return 0
 

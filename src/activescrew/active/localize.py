@@ -104,20 +104,9 @@ def fit_screw(
     plane = fit_plane_ransac(
         points, threshold=threshold_m, probability=probability, max_iterations=max_iterations, seed=seed
     )
-    x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=float).reshape(4)
-    central = np.zeros(seg.screw_mask.shape, dtype=bool)
-    w, h = x2 - x1, y2 - y1
-    central[int(max(y1 + h / 4, 0)) : int(np.ceil(y2 - h / 4)), int(max(x1 + w / 4, 0)) : int(np.ceil(x2 - w / 4))] = (
-        True
-    )
-    screw_points = depth_to_points(depth_m, intrinsics, seg.screw_mask & central, min_depth_m, max_depth_m)
-    if len(screw_points) == 0:  # no depth at the head's centre (specular): use the rest of the hull
-        screw_points = depth_to_points(depth_m, intrinsics, seg.screw_mask, min_depth_m, max_depth_m)
-    heights = plane.distances(screw_points) if len(screw_points) else np.zeros(0)
-    heights = heights[heights > 0]
-    head_height = float(np.percentile(heights, top_percentile)) if heights.size else 0.0
+    screw_points = _head_points(seg, depth_m, box_xyxy, intrinsics, min_depth_m, max_depth_m)
+    head_height, n_above = _head_height(plane, screw_points, top_percentile)
     ray = box_centre_ray(box_xyxy, intrinsics)
-    along = float(plane.normal @ ray)
     angle = angle_between(plane.normal, ray)
     incidence_deg = float(np.degrees(min(angle, np.pi - angle)))  # the normal's sign is arbitrary
     if incidence_deg > max_incidence_deg:
@@ -125,9 +114,97 @@ def fit_screw(
             f"background plane around box {np.round(np.asarray(box_xyxy, float), 1).tolist()} is seen edge-on: "
             f"its normal is {incidence_deg:.1f} deg from the box-centre ray (limit {max_incidence_deg} deg)"
         )
+    top = _top_on_plane(plane, head_height, ray)
+    return ScrewFit(seg, points, plane, top, head_height, n_above)
+
+
+def _head_points(
+    seg: ScrewSegmentation,
+    depth_m: NDArray[np.floating],
+    box_xyxy: ArrayLike,
+    intrinsics: Intrinsics,
+    min_depth_m: float,
+    max_depth_m: float,
+) -> FloatArray:
+    """The screw part's depth points [N, 3] in the central half of the box, else in the whole hull (m)."""
+    x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=float).reshape(4)
+    central = np.zeros(seg.screw_mask.shape, dtype=bool)
+    w, h = x2 - x1, y2 - y1
+    central[int(max(y1 + h / 4, 0)) : int(np.ceil(y2 - h / 4)), int(max(x1 + w / 4, 0)) : int(np.ceil(x2 - w / 4))] = (
+        True
+    )
+    points = depth_to_points(depth_m, intrinsics, seg.screw_mask & central, min_depth_m, max_depth_m)
+    if len(points) == 0:  # no depth at the head's centre (specular): use the rest of the hull
+        points = depth_to_points(depth_m, intrinsics, seg.screw_mask, min_depth_m, max_depth_m)
+    return points
+
+
+def _head_height(plane: PlaneFit, screw_points: FloatArray, top_percentile: float) -> tuple[float, int]:
+    """The ``top_percentile`` height of the points above the plane (m; 0 when none is) and their count."""
+    heights = plane.distances(screw_points) if len(screw_points) else np.zeros(0)
+    heights = heights[heights > 0]
+    return (float(np.percentile(heights, top_percentile)) if heights.size else 0.0), int(heights.size)
+
+
+def _top_on_plane(plane: PlaneFit, head_height_m: float, ray: FloatArray) -> FloatArray:
+    """Where the ray (camera frame, z = 1) meets the plane raised by the head height, m."""
+    along = float(plane.normal @ ray)
     # a ray grazing the surface has no stable intersection; fall back to the plane's point
-    top = plane.point.copy() if abs(along) < 1e-6 else ray * (plane.offset_m + head_height) / along
-    return ScrewFit(seg, points, plane, top, head_height, int(heights.size))
+    if abs(along) < 1e-6:
+        return plane.point.copy()
+    return np.asarray(ray * (plane.offset_m + head_height_m) / along, dtype=float)
+
+
+def refit_plane_behind(
+    fit: ScrewFit,
+    depth_m: NDArray[np.floating],
+    box_xyxy: ArrayLike,
+    intrinsics: Intrinsics,
+    gap_m: float = 0.002,
+    min_points: int = 30,
+    threshold_m: float = 0.001,
+    probability: float = 0.99,
+    max_iterations: int = 1000,
+    min_depth_m: float = 0.1,
+    max_depth_m: float = 2.0,
+    top_percentile: float = 90.0,
+    max_incidence_deg: float = 85.0,
+    height_range_m: tuple[float, float] = FASTENER_HEAD_HEIGHT_RANGE_M,
+    seed: int | None = 0,
+) -> ScrewFit | None:
+    """The fit on a second plane behind the first, for a head whose depth lies below the first one.
+
+    A busbar or cable over the head can hold most of the crop's background, so RANSAC takes its
+    surface and the head's points lie under it (``fit.head_height_points == 0`` although the head has
+    depth). The plane is then fitted again to the background points at least ``gap_m`` (m) behind the
+    first one. Returns that fit when the head stands on it ``height_range_m`` (m) high, else None (no
+    depth on the head, fewer than ``min_points`` points behind, no plane, one seen more than
+    ``max_incidence_deg`` (deg) off the box-centre ray, an implausible height). The other arguments
+    are ``fit_screw``'s.
+    """
+    if fit.head_height_points:
+        return None
+    screw_points = _head_points(fit.segmentation, depth_m, box_xyxy, intrinsics, min_depth_m, max_depth_m)
+    if len(screw_points) == 0:
+        return None
+    behind = fit.background_points[fit.plane.distances(fit.background_points) < -gap_m]
+    if len(behind) < min_points:
+        return None
+    try:
+        plane = fit_plane_ransac(
+            behind, threshold=threshold_m, probability=probability, max_iterations=max_iterations, seed=seed
+        )
+    except PlaneFitError:
+        return None
+    ray = box_centre_ray(box_xyxy, intrinsics)
+    angle = angle_between(plane.normal, ray)
+    if np.degrees(min(angle, np.pi - angle)) > max_incidence_deg:
+        return None
+    head_height, n_above = _head_height(plane, screw_points, top_percentile)
+    if n_above == 0 or not height_range_m[0] <= head_height <= height_range_m[1]:
+        return None
+    top = _top_on_plane(plane, head_height, ray)
+    return ScrewFit(fit.segmentation, behind, plane, top, head_height, n_above)
 
 
 # Box edges in xyxy order: left, top, right, bottom.

@@ -41,6 +41,9 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-occluded-box-fit", action="store_true",
                         help="place every head by its box centre, also where a part in front cuts the box short "
                              "(default: such heads are placed by the box edges left uncut)")
+    parser.add_argument("--no-plane-behind", action="store_true",
+                        help="keep the first background plane also where the head's depth lies under it "
+                             "(default: such heads are placed on a plane fitted to the background behind it)")
     parser.add_argument("--json", dest="json_out", help="write map.json here")
     parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder")
 
@@ -108,6 +111,7 @@ def run_map(args: argparse.Namespace) -> int:
         revisit=not args.no_revisit,
         look_past_views=args.look_past_views,
         occluded_box_fit=not args.no_occluded_box_fit,
+        plane_behind=not args.no_plane_behind,
     )
     config = replace(config, loop=replace(config.loop, refine_boxes=not args.no_box_refinement))
     if args.sim:

@@ -30,6 +30,7 @@ from activescrew.active.localize import (
     occluded_edges,
     occluded_top_centre,
     plausible_head_height,
+    refit_plane_behind,
 )
 from activescrew.active.loop import ActiveScrewDetector, BoxRefiner, ScrewDetector, as_detections
 from activescrew.active.records import LoopResult
@@ -86,6 +87,10 @@ class MapConfig:
     # edges: a cylinder fitted to them (active.localize.occluded_top_centre), not by the box centre
     occluded_box_fit: bool = True
     occluded_head_height_m: float = 0.004  # ...for a head without depth on it, this tall, m
+    # a head whose depth lies under the fitted plane (a busbar or cable above it took the fit) is placed
+    # on a second plane fitted to the background behind the first (active.localize.refit_plane_behind)
+    # when that estimate agrees with the depth in the box (``depth_check_m``) and the first did not
+    plane_behind: bool = True
     max_box_aspect: float = 1.6  # boxes longer than this / cos(view angle) are partly hidden, -
     depth_check_m: float = 0.010  # estimates this far from the depth inside their box are unreliable, m
     # a box whose raised part (head height above the local plane) is lower than this is a print, a
@@ -570,6 +575,25 @@ class PackMapper:
         )
         return occluded_top_centre(box, cut, fit.plane, height, top, frame.intrinsics)
 
+    def _plane_behind(self, frame: RGBDFrame, box: Any, fit: ScrewFit, seed: int) -> ScrewFit:
+        """``fit``, or its refit on the plane behind when only the refit agrees with the box's depth."""
+        measured = box_depth_m(frame.depth_m, box, self.config.loop.min_depth_m)
+        if not np.isfinite(measured):
+            return fit
+        first = oblique_top_centre(fit, box, frame.intrinsics, self.config.box_centre_height)
+        if float(first[2]) - measured >= -self.config.depth_check_m:  # the first plane is not in front
+            return fit
+        opts = self.config.loop.screw_fit_options()
+        opts.pop("min_background_points")
+        refit = refit_plane_behind(
+            fit, frame.depth_m, box, frame.intrinsics,
+            height_range_m=(self.config.min_head_height_m, self.config.max_head_height_m), seed=seed, **opts,
+        )
+        if refit is None:
+            return fit
+        second = oblique_top_centre(refit, box, frame.intrinsics, self.config.box_centre_height)
+        return refit if abs(float(second[2]) - measured) <= self.config.depth_check_m else fit
+
     def _implausible_height(self, head_height_m: float, points: int) -> bool:
         """A raised part too flat or too tall for a fastener (only judged where depth covers the head)."""
         limits = (self.config.min_head_height_m, self.config.max_head_height_m)
@@ -608,6 +632,8 @@ class PackMapper:
                 except (SegmentationError, PlaneFitError) as exc:
                     log.info("view %d: box %d not localised: %s", view_id, i, exc)
                     break
+            if fit is not None and fit.head_height_points == 0 and self.config.plane_behind:
+                fit = self._plane_behind(frame, box, fit, cfg.seed + 7919 * view_id + i)
             if fit is None or self._implausible_height(fit.head_height_m, fit.head_height_points):
                 continue
             top = oblique_top_centre(fit, box, frame.intrinsics, self.config.box_centre_height)
