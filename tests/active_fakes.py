@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -11,6 +12,9 @@ from activescrew.geometry.camera import Intrinsics, deproject, project
 from activescrew.geometry.transforms import invert, look_along, transform_points
 from activescrew.hardware.interfaces import Arm, Camera, FrameError, MoveResult, RGBDFrame
 from activescrew.hardware.safety import SafetyLimits
+
+if TYPE_CHECKING:
+    from activescrew.mapping.scan import MapConfig, PackMapper
 
 INTRINSICS = Intrinsics.d435().scaled(320, 240)
 
@@ -181,3 +185,26 @@ def oblique_setup(tilt_deg: float = 35.0, view_deg: float = 40.0, seed: int = 0,
     limits = limits or SafetyLimits()
     arm = FakeArm(T_base_camera, limits)
     return scene, arm
+
+
+def one_view_mapper(rgb: np.ndarray, depth_m: np.ndarray, T_base_camera: np.ndarray, box: np.ndarray,
+                    intrinsics: Intrinsics, config: MapConfig) -> PackMapper:
+    """A PackMapper whose camera always returns this one frame and whose detector finds one hex_screw box."""
+    from activescrew.mapping.plan import ScanPlan
+    from activescrew.mapping.scan import PackMapper
+
+    class OneFrame:
+        def __init__(self) -> None:
+            self.intrinsics = intrinsics
+
+        def read(self) -> RGBDFrame:
+            return RGBDFrame(rgb=rgb, depth_m=depth_m, intrinsics=intrinsics, T_base_camera=T_base_camera)
+
+    class OneBox:
+        def detect(self, image: np.ndarray) -> Detections2D:
+            return Detections2D(np.asarray(box, np.float32)[None], np.ones(1, np.float32), np.zeros(1, np.int64),
+                                ["hex_screw"])
+
+    plan = ScanPlan(viewpoints=[], base_positions=[np.eye(4)], tiles=[])
+    return PackMapper(OneBox(), OneFrame(), FakeArm(T_base_camera, SafetyLimits()), plan, config,  # type: ignore[arg-type]
+                      reachable=lambda T: True)

@@ -6,16 +6,12 @@ import numpy as np
 import pytest
 
 from activescrew.active.localize import BOX_EDGES, _cylinder_box, occluded_edges, occluded_top_centre
-from activescrew.active.records import Detections2D
 from activescrew.geometry.camera import Intrinsics, deproject
 from activescrew.geometry.plane import PlaneFit
 from activescrew.geometry.transforms import look_along
-from activescrew.hardware.interfaces import RGBDFrame
-from activescrew.hardware.safety import SafetyLimits
-from activescrew.mapping.plan import ScanPlan
-from activescrew.mapping.scan import MapConfig, PackMapper
+from activescrew.mapping.scan import MapConfig
 
-from .active_fakes import FakeArm
+from .active_fakes import one_view_mapper
 
 K = Intrinsics(width=640, height=480, fx=615.0, fy=615.0, cx=319.5, cy=239.5)
 
@@ -151,21 +147,9 @@ def test_the_mapper_places_a_head_under_a_bar_edge_by_its_uncut_edges():
     rows, cols = np.nonzero(visible)
     box = np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1], np.float32)
 
-    class Camera:
-        intrinsics = K
-
-        def read(self) -> RGBDFrame:
-            return RGBDFrame(rgb=rgb, depth_m=depth, intrinsics=K, T_base_camera=T)
-
-    class Detector:
-        def detect(self, image: np.ndarray) -> Detections2D:
-            return Detections2D(box[None], np.ones(1, np.float32), np.zeros(1, np.int64), ["hex_screw"])
-
     errors = {}
     for on in (False, True):
-        plan = ScanPlan(viewpoints=[], base_positions=[np.eye(4)], tiles=[])
-        mapper = PackMapper(Detector(), Camera(), FakeArm(T, SafetyLimits()), plan, MapConfig(occluded_box_fit=on),
-                            reachable=lambda T: True)  # type: ignore[arg-type]
+        mapper = one_view_mapper(rgb, depth, T, box, K, MapConfig(occluded_box_fit=on))
         mapper._capture_view("look_past")
         (observation,) = mapper.observations
         errors[on] = float(np.linalg.norm(observation.position_base_m - top))

@@ -6,15 +6,11 @@ import numpy as np
 import pytest
 
 from activescrew.active.localize import fit_screw, refit_plane_behind
-from activescrew.active.records import Detections2D
 from activescrew.geometry.camera import Intrinsics, deproject
 from activescrew.geometry.transforms import angle_between, look_along, transform_points
-from activescrew.hardware.interfaces import RGBDFrame
-from activescrew.hardware.safety import SafetyLimits
-from activescrew.mapping.plan import ScanPlan
-from activescrew.mapping.scan import MapConfig, PackMapper
+from activescrew.mapping.scan import MapConfig
 
-from .active_fakes import FakeArm
+from .active_fakes import one_view_mapper
 
 K = Intrinsics(width=640, height=480, fx=615.0, fy=615.0, cx=319.5, cy=239.5)
 
@@ -120,19 +116,7 @@ def _mapper_estimate(scene: _RecessScene, tilt: float, config: MapConfig, depth_
     if depth_edit is not None:
         depth = depth_edit(depth, box)
 
-    class Camera:
-        intrinsics = K
-
-        def read(self) -> RGBDFrame:
-            return RGBDFrame(rgb=rgb, depth_m=depth, intrinsics=K, T_base_camera=T)
-
-    class Detector:
-        def detect(self, image: np.ndarray) -> Detections2D:
-            return Detections2D(box[None], np.ones(1, np.float32), np.zeros(1, np.int64), ["hex_screw"])
-
-    plan = ScanPlan(viewpoints=[], base_positions=[np.eye(4)], tiles=[])
-    mapper = PackMapper(Detector(), Camera(), FakeArm(T, SafetyLimits()), plan, config,
-                        reachable=lambda T: True)  # type: ignore[arg-type]
+    mapper = one_view_mapper(rgb, depth, T, box, K, config)
     mapper._capture_view("look_past")
     (observation,) = mapper.observations
     return observation
