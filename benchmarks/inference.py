@@ -21,6 +21,7 @@ Network forward only (no letterbox/NMS). Needs the ``bench`` and ``onnx`` extras
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import sys
@@ -134,9 +135,9 @@ def main(argv: list[str] | None = None) -> int:
                 }
                 if bf16_ok:
                     fns["bf16_channels_last"] = run(fused_cl, x_cl, True)
-                fns["onnxruntime"] = lambda ort=ort, x=x: ort(x)
+                fns["onnxruntime"] = functools.partial(ort, x)
                 if ort_int8 is not None:
-                    fns["onnxruntime_int8"] = lambda ort_int8=ort_int8, x=x: ort_int8(x)
+                    fns["onnxruntime_int8"] = functools.partial(ort_int8, x)
                 if ref is not None:
                     fns["reference"] = run(ref, x)
                 times = interleaved_ms(fns, args.runs, args.warmup)

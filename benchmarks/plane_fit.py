@@ -18,6 +18,7 @@ import itertools
 import json
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -102,6 +103,7 @@ def main() -> None:
     parser.add_argument("--json", help="write the per-cell results here")
     args = parser.parse_args()
 
+    o3d: Any
     try:
         import open3d as o3d
     except ImportError:  # the bench extra is not installed

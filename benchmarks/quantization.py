@@ -85,10 +85,10 @@ def main(argv: list[str] | None = None) -> int:
           f"calibrated on {len(calib)} training images of {args.calib}; {args.threads} thread(s)\n")
     print("| model | mAP50 (%) | mAP75 (%) | mAP50:95 (%) | float32 detections found again (IoU 0.75) | ms per image |")
     print("|---|---:|---:|---:|---:|---:|")
-    for r in rows:
-        again = f"{r['found_again']:.0%}" if "found_again" in r else "-"
-        print(f"| {r['variant']} | {r['mAP50'] * 100:.2f} | {r['mAP75'] * 100:.2f} | {r['mAP'] * 100:.2f} | {again} "
-              f"| {r['ms_per_image']:.0f} |")
+    for result in rows:
+        again = f"{result['found_again']:.0%}" if "found_again" in result else "-"
+        print(f"| {result['variant']} | {result['mAP50'] * 100:.2f} | {result['mAP75'] * 100:.2f} "
+              f"| {result['mAP'] * 100:.2f} | {again} | {result['ms_per_image']:.0f} |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
     return 0
