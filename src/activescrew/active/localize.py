@@ -107,8 +107,7 @@ def fit_screw(
     screw_points = _head_points(seg, depth_m, box_xyxy, intrinsics, min_depth_m, max_depth_m)
     head_height, n_above = _head_height(plane, screw_points, top_percentile)
     ray = box_centre_ray(box_xyxy, intrinsics)
-    angle = angle_between(plane.normal, ray)
-    incidence_deg = float(np.degrees(min(angle, np.pi - angle)))  # the normal's sign is arbitrary
+    incidence_deg = _incidence_deg(plane, ray)
     if incidence_deg > max_incidence_deg:
         raise PlaneFitError(
             f"background plane around box {np.round(np.asarray(box_xyxy, float), 1).tolist()} is seen edge-on: "
@@ -144,6 +143,12 @@ def _head_height(plane: PlaneFit, screw_points: FloatArray, top_percentile: floa
     heights = plane.distances(screw_points) if len(screw_points) else np.zeros(0)
     heights = heights[heights > 0]
     return (float(np.percentile(heights, top_percentile)) if heights.size else 0.0), int(heights.size)
+
+
+def _incidence_deg(plane: PlaneFit, ray: FloatArray) -> float:
+    """Angle between the plane's normal and the ray, deg, in [0, 90] (the normal's sign is arbitrary)."""
+    angle = angle_between(plane.normal, ray)
+    return float(np.degrees(min(angle, np.pi - angle)))
 
 
 def _top_on_plane(plane: PlaneFit, head_height_m: float, ray: FloatArray) -> FloatArray:
@@ -197,8 +202,7 @@ def refit_plane_behind(
     except PlaneFitError:
         return None
     ray = box_centre_ray(box_xyxy, intrinsics)
-    angle = angle_between(plane.normal, ray)
-    if np.degrees(min(angle, np.pi - angle)) > max_incidence_deg:
+    if _incidence_deg(plane, ray) > max_incidence_deg:
         return None
     head_height, n_above = _head_height(plane, screw_points, top_percentile)
     if n_above == 0 or not height_range_m[0] <= head_height <= height_range_m[1]:
