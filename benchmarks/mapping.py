@@ -30,12 +30,15 @@ TARGETS = {"recall": 0.99, "precision": 0.99, "median_position_error_mm": 1.5, "
 def run_pack(
     seed: int, weights: str | None, conf: float, look_past_views: int, refiner: Any, flip_tta: bool = False,
     box_from_view: bool = False, occluded_box_fit: bool = True, plane_behind: bool = True,
+    confirm_views: int | None = None,
 ) -> dict[str, Any]:
+    from activescrew.mapping.confirm import ConfirmConfig
     from activescrew.mapping.scan import MapConfig
     from activescrew.mapping.simulation import map_simulated_pack, score_map, screws_in_sight
     from activescrew.sim import SimCell
 
     t0 = time.perf_counter()
+    confirm = ConfirmConfig() if confirm_views is None else ConfirmConfig(views=confirm_views)
     with SimCell(seed) as cell:
         if weights:
             from activescrew.active.commands import load_detector
@@ -54,7 +57,8 @@ def run_pack(
             patches = patches_from_box(extent.lo_m, extent.hi_m)
         result, truth = map_simulated_pack(
             cell, detector, MapConfig(look_past_views=look_past_views, occluded_box_fit=occluded_box_fit,
-                                     plane_behind=plane_behind),
+                                     plane_behind=plane_behind,
+                                     confirm=confirm),
             box_refiner=refiner, patches=patches,
         )
         wall_s = time.perf_counter() - t0
@@ -102,8 +106,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-plane-behind", action="store_true",
                         help="keep the first background plane where the head's depth lies under it (map "
                              "default: such heads are placed on a plane fitted behind it)")
+    confirm_default = MapConfig().confirm.views
+    parser.add_argument("--confirm-views", type=int, default=confirm_default, metavar="N",
+                        help=f"at most N closer views of sightings too weak for the map ({confirm_default}, the "
+                             "map default; 0 = off)")
     parser.add_argument("--json", dest="json_out", help="write the rows and the summary here")
     args = parser.parse_args(argv)
+    if args.confirm_views < 0:
+        parser.error(f"--confirm-views must be >= 0, got {args.confirm_views}")
     if args.threads is not None and args.threads < 1:
         parser.error(f"--threads must be at least 1, got {args.threads}")
     import torch
@@ -125,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(args.packs):
         row = run_pack(
             args.first_seed + i, args.weights, args.conf, args.look_past_views, refiner, args.flip_tta,
-            args.pack_box_from_view, not args.no_occluded_box_fit, not args.no_plane_behind,
+            args.pack_box_from_view, not args.no_occluded_box_fit, not args.no_plane_behind, args.confirm_views,
         )
         rows.append(row)
         print(
@@ -139,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{'the box measured from an overview frame' if args.pack_box_from_view else 'the true surfaces'}, "
         f"cut boxes placed {'by their centre' if args.no_occluded_box_fit else 'by their uncut edges'}, "
         f"heads under their first plane {'left there' if args.no_plane_behind else 'placed on the plane behind'}, "
+        f"confirmation views <= {args.confirm_views}, "
         f"{torch.get_num_threads()} torch threads\n"
     )
     print(
@@ -198,14 +209,16 @@ def main(argv: list[str] | None = None) -> int:
     loops = sum(r["cycle"]["active_loops"] for r in rows)
     print(
         f"\n{views / len(rows):.1f} captures ({sum(r['cycle']['look_past_views'] for r in rows) / len(rows):.1f} "
-        f"look-past) and {loops / len(rows):.1f} active-loop runs per pack; "
+        f"look-past, {sum(r['cycle']['confirmation_views'] for r in rows) / len(rows):.1f} confirmation) and "
+        f"{loops / len(rows):.1f} active-loop runs per pack; "
         f"{sum(r['skipped_viewpoints'] for r in rows)} scan viewpoints skipped in all"
     )
     if args.json_out:
         Path(args.json_out).write_text(
             json.dumps({"detector": label, "box_refiner": refiner_label, "torch_threads": torch.get_num_threads(),
                         "occluded_box_fit": not args.no_occluded_box_fit,
-                        "plane_behind": not args.no_plane_behind, "rows": rows, "summary": summary}, indent=1)
+                        "plane_behind": not args.no_plane_behind, "confirm_views": args.confirm_views,
+                        "rows": rows, "summary": summary}, indent=1)
         )
     return 0
 

@@ -86,6 +86,11 @@ def test_negative_look_past_views_is_refused():
         main(["map", "--sim", "--truth-detector", "--look-past-views", "-1"])
 
 
+def test_negative_confirm_views_is_refused():
+    with pytest.raises(SystemExit, match="confirm-views must be >= 0, got -2"):
+        main(["map", "--sim", "--truth-detector", "--confirm-views", "-2"])
+
+
 def test_screws_under_a_busbar_are_out_of_sight_and_scored_apart():
     from activescrew.mapping.simulation import score_map, screws_in_sight
     from activescrew.sim import SimCell

@@ -44,6 +44,10 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-plane-behind", action="store_true",
                         help="keep the first background plane also where the head's depth lies under it "
                              "(default: such heads are placed on a plane fitted to the background behind it)")
+    confirm_default = MapConfig().confirm.views
+    parser.add_argument("--confirm-views", type=int, default=confirm_default, metavar="N",
+                        help="at the end, at most N closer views of sightings too weak for the map, each from the "
+                             f"direction of its best detection (default {confirm_default}; 0 = off)")
     parser.add_argument("--json", dest="json_out", help="write map.json here")
     parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder")
 
@@ -79,7 +83,10 @@ def _summary(result: Any, truth: dict[str, Any] | None, label: str) -> None:
         print(f"  skipped {line}")
     rows = [
         ("screws mapped", len(result.screws)),
-        ("views (scan)", f"{cycle['views']} ({cycle['scan_views']})"),
+        (
+            "views (scan / look-past / confirmation)",
+            f"{cycle['views']} ({cycle['scan_views']} / {cycle['look_past_views']} / {cycle['confirmation_views']})",
+        ),
         ("active loops (converged)", f"{cycle['active_loops']} ({cycle['converged_loops']})"),
         ("flagged for revisit / still unaligned", f"{cycle['flagged_for_revisit']} / {cycle['unresolved']}"),
         ("cycle time total / per screw (s)", f"{cycle['total_s']} / {cycle['per_screw_s']}"),
@@ -107,11 +114,14 @@ def run_map(args: argparse.Namespace) -> int:
 
     if args.look_past_views < 0:
         raise SystemExit(f"--look-past-views must be >= 0, got {args.look_past_views}")
+    if args.confirm_views < 0:
+        raise SystemExit(f"--confirm-views must be >= 0, got {args.confirm_views}")
     config = MapConfig(
         revisit=not args.no_revisit,
         look_past_views=args.look_past_views,
         occluded_box_fit=not args.no_occluded_box_fit,
         plane_behind=not args.no_plane_behind,
+        confirm=replace(MapConfig().confirm, views=args.confirm_views),
     )
     config = replace(config, loop=replace(config.loop, refine_boxes=not args.no_box_refinement))
     if args.sim:

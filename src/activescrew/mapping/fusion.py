@@ -133,7 +133,7 @@ class Observation:
     T_base_camera: FloatArray  # camera pose of that capture
     plane_inliers: int = 0  # inliers of the local background plane
     truncated: bool = False  # the box touches the image border
-    source: str = "scan"  # "scan", "align" (active-loop views), "revisit" or "look_past"
+    source: str = "scan"  # "scan", "align" (active-loop views), "revisit", "look_past" or "confirm"
     box_xyxy: FloatArray | None = None  # [4] the detection's box, px (edge coordinates)
     intrinsics: Intrinsics | None = None  # of the view, to project other estimates into the box
     head_height_m: float | None = None  # raised part above the local plane, m; None: no depth on it
@@ -517,7 +517,7 @@ def _fuse_up_to(
         if len(seen) < cfg.min_views_all_unreliable and all(o.truncated for o in support):
             continue
         sigma_m = float(1.0 / math.sqrt(w.sum()))
-        if float(np.mean([o.score for o in support])) < cfg.weak_mean_score and sigma_m > cfg.weak_max_sigma_m:
+        if _weak(support, sigma_m, cfg):
             continue
         out.append(
             FusedScrew(
@@ -554,3 +554,14 @@ def drop_close_duplicates(screws: list[FusedScrew], radius_m: float) -> list[Fus
         ):
             kept.append(i)
     return [screws[i] for i in sorted(kept)]
+
+
+def _weak(support: list[Observation], sigma_m: float, cfg: FusionConfig) -> bool:
+    """Detections weak on average, placed no better than ``weak_max_sigma_m``: many weak boxes, not a screw.
+
+    A detection at least ``weak_mean_score`` from a confirmation view (``mapping.confirm``) clears the
+    sighting: that view was aimed at it, closer, to test exactly this.
+    """
+    if any(o.source == "confirm" and o.score >= cfg.weak_mean_score for o in support):
+        return False
+    return float(np.mean([o.score for o in support])) < cfg.weak_mean_score and sigma_m > cfg.weak_max_sigma_m

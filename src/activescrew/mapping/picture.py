@@ -51,7 +51,11 @@ def draw_map(
     if truth_positions_m is not None and len(truth_positions_m):
         t = 1000 * np.asarray(truth_positions_m)
         ax.scatter(t[:, 0], t[:, 1], t[:, 2], s=30, facecolors="none", edgecolors="tab:green", label="truth")
-    for phase, colour, label in (("scan", "tab:gray", "scan views"), ("look_past", "tab:purple", "look-past views")):
+    for phase, colour, label in (
+        ("scan", "tab:gray", "scan views"),
+        ("look_past", "tab:purple", "look-past views"),
+        ("confirm", "tab:orange", "confirmation views"),
+    ):
         views = [np.array(v["T_ref_camera"])[:3, 3] * 1000 for v in result.views if v["phase"] == phase]
         if views:
             v = np.array(views)

@@ -44,6 +44,7 @@ from activescrew.geometry.transforms import (
 )
 from activescrew.hardware.interfaces import Arm, ArmError, Camera, FrameError, MoveResult, RGBDFrame
 from activescrew.hardware.safety import SafetyLimits, UnsafeMotion, check_standoff
+from activescrew.mapping.confirm import ConfirmConfig, confirmation_candidates, confirmation_pose
 from activescrew.mapping.coverage import (
     CoverageConfig,
     SurfaceSamples,
@@ -54,14 +55,14 @@ from activescrew.mapping.coverage import (
 )
 from activescrew.mapping.fusion import FusedScrew, FusionConfig, Observation, ViewRecord, fuse
 from activescrew.mapping.order import cost_matrix, path_cost, plan_order
-from activescrew.mapping.plan import Reachable, ScanConfig, ScanPlan, ik_reachability, lowest_z_m
+from activescrew.mapping.plan import Reachable, ScanConfig, ScanPlan, ik_reachability, lowest_z_m, reachable_roll
 from activescrew.perception.segment import SegmentationError
 from activescrew.sim import ur10e
 
 FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
-PHASES = ("scan", "align", "revisit", "look_past")
+PHASES = ("scan", "align", "revisit", "look_past", "confirm")
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,7 @@ class MapConfig:
     least_turn_roll: bool = True
     look_past_views: int = 10  # at most this many views past occluders at surface parts still hidden (0: off)
     coverage: CoverageConfig = field(default_factory=CoverageConfig)  # what counts as hidden; look-past views
+    confirm: ConfirmConfig = field(default_factory=ConfirmConfig)  # closer second looks at weak sightings
     max_alignments: int = 300  # active-loop runs at most (scan and revisits together)
     border_px: float = 2.0  # boxes this close to the image border are truncated (weighted down), px
     box_centre_height: float = 0.5  # the box centre images the axis at this fraction of the head, -
@@ -210,6 +212,7 @@ class MapResult:
     skipped_viewpoints: list[str]  # viewpoints not visited and why
     flagged_for_revisit: int  # screws that were seen only obliquely after the scan
     look_past_views: int  # views taken past occluders after the scan and revisits
+    confirmation_views: int  # closer second looks at weak sightings, after the look-past views
     unresolved: list[int]  # map ids still without an aligned view
     tool_path_m: float  # length of the unscrewing path, m
     tool_path_cost: float  # its cost including approach changes, m-equivalent
@@ -234,6 +237,7 @@ class MapResult:
             "converged_loops": sum(r["outcome"] == "converged" for r in self.loops),
             "flagged_for_revisit": self.flagged_for_revisit,
             "look_past_views": self.look_past_views,
+            "confirmation_views": self.confirmation_views,
             "unresolved": len(self.unresolved),
             "tool_path_m": round(self.tool_path_m, 4),
         }
@@ -342,6 +346,7 @@ class PackMapper:
                     continue
                 self._align(s, "revisit")
         look_past = self._look_past() if cfg.look_past_views > 0 else 0
+        confirm = self._confirm() if cfg.confirm.views > 0 else 0
         screws = self._fuse()
         t0 = time.perf_counter()
         here = transform_points(self.T_ref_base, self.meter.tcp_pose()[:3, 3])
@@ -366,6 +371,7 @@ class PackMapper:
             skipped_viewpoints=skipped,
             flagged_for_revisit=len(flagged),
             look_past_views=look_past,
+            confirmation_views=confirm,
             unresolved=[i for i, s in enumerate(screws) if s.needs_revisit],
             tool_path_m=length,
             tool_path_cost=path_cost(order, cost) if len(screws) else 0.0,
@@ -421,6 +427,50 @@ class PackMapper:
             marked = self._mark_detected(samples, marked)
             done = len(self.view_records)
             self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
+        return taken
+
+    def _confirm(self) -> int:
+        """Closer views of the sightings the final map would drop (``confirm.confirmation_candidates``),
+        nearest first; returns how many were taken."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        unfiltered = fuse(
+            self.observations,
+            replace(cfg.fusion, min_confidence=0.0, min_views_all_unreliable=1, weak_mean_score=0.0),
+            self.view_records,
+        )
+        candidates = self._nearest_first(confirmation_candidates(unfiltered, self._fuse(), cfg.confirm))
+        floor_z = lowest_z_m(self.plan.tiles) + cfg.scan.min_camera_height_m
+        self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
+        taken = 0
+        for screw in candidates:
+            if taken >= cfg.confirm.views:
+                break
+            T0 = confirmation_pose(
+                screw, cfg.confirm.standoff_m, cfg.confirm.fused_view_angle_deg,
+                self.limits.min_standoff_m + cfg.confirm.standoff_margin_m,
+            )
+            try:
+                check_standoff(T0, screw.position_base_m, screw.axis_base, self.limits)  # all in the reference frame
+            except UnsafeMotion as exc:
+                log.info("confirmation view of %s: %s", np.round(screw.position_base_m, 3), exc)
+                continue
+            T_ref_camera = None
+            if T0[2, 3] >= floor_z:
+                T_ref_camera = reachable_roll(T0, self.T_ref_base, cfg.scan, self.reachable)
+            if T_ref_camera is None:
+                log.info("confirmation view of %s: out of reach", np.round(screw.position_base_m, 3))
+                continue
+            self.meter.phase = "confirm"
+            error = self._move_camera(self._least_turn(invert(self.T_ref_base) @ T_ref_camera))
+            if error:
+                self.progress(f"confirmation view skipped: {error}")
+                continue
+            view_id = self._capture_view("confirm")
+            if view_id is None:
+                continue
+            taken += 1
+            self.progress(f"confirmation view {taken}: {self.views[-1]['detections']} detections")
         return taken
 
     def _least_turn(self, T_base_camera: FloatArray) -> FloatArray:
