@@ -408,12 +408,7 @@ class PackMapper:
                 break
             T_ref_camera, gain = choice
             tried.append(T_ref_camera)
-            self.meter.phase = "look_past"
-            error = self._move_camera(self._least_turn(invert(self.T_ref_base) @ T_ref_camera))
-            if error:
-                self.progress(f"look-past view skipped: {error}")
-                continue
-            view_id = self._capture_view("look_past")
+            view_id = self._take_view(T_ref_camera, "look_past", "look-past view")
             if view_id is None:
                 continue
             taken += 1
@@ -461,17 +456,21 @@ class PackMapper:
             if T_ref_camera is None:
                 log.info("confirmation view of %s: out of reach", np.round(screw.position_base_m, 3))
                 continue
-            self.meter.phase = "confirm"
-            error = self._move_camera(self._least_turn(invert(self.T_ref_base) @ T_ref_camera))
-            if error:
-                self.progress(f"confirmation view skipped: {error}")
-                continue
-            view_id = self._capture_view("confirm")
-            if view_id is None:
+            if self._take_view(T_ref_camera, "confirm", "confirmation view") is None:
                 continue
             taken += 1
             self.progress(f"confirmation view {taken}: {self.views[-1]['detections']} detections")
         return taken
+
+    def _take_view(self, T_ref_camera: FloatArray, phase: str, label: str) -> int | None:
+        """Move to a view (reference frame; the roll that turns the wrist least) and capture it; its view id,
+        or None when the move or the frame failed."""
+        self.meter.phase = phase
+        error = self._move_camera(self._least_turn(invert(self.T_ref_base) @ T_ref_camera))
+        if error:
+            self.progress(f"{label} skipped: {error}")
+            return None
+        return self._capture_view(phase)
 
     def _least_turn(self, T_base_camera: FloatArray) -> FloatArray:
         """``T_base_camera`` or the same view rolled by 180 deg, whichever the arm reaches with the smaller
