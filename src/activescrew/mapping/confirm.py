@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from activescrew.geometry.transforms import angle_between, look_along
-from activescrew.mapping.fusion import FusedScrew, Observation
+from activescrew.geometry.transforms import look_along
+from activescrew.mapping.fusion import FusedScrew
 
 FloatArray = NDArray[np.float64]
 
@@ -80,11 +80,7 @@ def confirmation_pose(
     surface plane (``SafetyLimits.min_standoff_m``: 0.28 m at 60 deg would put it 0.14 m from it).
     """
     axis = np.asarray(screw.axis_base, dtype=float)
-
-    def view_angle_deg(o: Observation) -> float:
-        return float(np.degrees(angle_between(-np.asarray(o.T_base_camera, float)[:3, 2], axis)))
-
-    fused = [o for o in screw.observations if view_angle_deg(o) <= fused_view_angle_deg]
+    fused = [o for o in screw.observations if o.view_angle_deg <= fused_view_angle_deg]
     best = max(fused or screw.observations, key=lambda o: o.score)
     T = np.asarray(best.T_base_camera, dtype=float)
     direction = T[:3, 3] - screw.position_base_m

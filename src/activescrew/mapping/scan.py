@@ -392,7 +392,7 @@ class PackMapper:
         update_coverage(samples, self.view_records, cfg.coverage)
         marked = self._mark_detected(samples, 0)
         done = len(self.view_records)
-        floor_z = lowest_z_m(self.plan.tiles) + cfg.scan.min_camera_height_m
+        floor_z = self._floor_z()
         intrinsics = self.view_records[0].intrinsics
         tried: list[FloatArray] = []
         taken = 0
@@ -435,7 +435,7 @@ class PackMapper:
             self.view_records,
         )
         candidates = self._nearest_first(confirmation_candidates(unfiltered, self._fuse(), cfg.confirm))
-        floor_z = lowest_z_m(self.plan.tiles) + cfg.scan.min_camera_height_m
+        floor_z = self._floor_z()
         self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
         taken = 0
         for screw in candidates:
@@ -461,6 +461,10 @@ class PackMapper:
             taken += 1
             self.progress(f"confirmation view {taken}: {self.views[-1]['detections']} detections")
         return taken
+
+    def _floor_z(self) -> float:
+        """Lowest camera height for look-past and confirmation views (reference frame, m)."""
+        return lowest_z_m(self.plan.tiles) + self.config.scan.min_camera_height_m
 
     def _take_view(self, T_ref_camera: FloatArray, phase: str, label: str) -> int | None:
         """Move to a view (reference frame; the roll that turns the wrist least) and capture it; its view id,
