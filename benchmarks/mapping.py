@@ -30,7 +30,7 @@ TARGETS = {"recall": 0.99, "precision": 0.99, "median_position_error_mm": 1.5, "
 def run_pack(
     seed: int, weights: str | None, conf: float, look_past_views: int, refiner: Any, flip_tta: bool = False,
     box_from_view: bool = False, occluded_box_fit: bool = True, plane_behind: bool = True,
-    confirm_views: int | None = None,
+    confirm_views: int | None = None, verifier: Any = None,
 ) -> dict[str, Any]:
     from activescrew.mapping.confirm import ConfirmConfig
     from activescrew.mapping.scan import MapConfig
@@ -44,6 +44,10 @@ def run_pack(
             from activescrew.active.commands import load_detector
 
             detector, _ = load_detector(weights, conf, flip_tta)
+            if verifier is not None:
+                from activescrew.detection.verifier import VerifiedDetector
+
+                detector = VerifiedDetector(detector, verifier)
         else:
             from activescrew.active.truth import SimTruthDetector
 
@@ -110,6 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--confirm-views", type=int, default=confirm_default, metavar="N",
                         help=f"at most N closer views of sightings too weak for the map ({confirm_default}, the "
                              "map default; 0 = off)")
+    parser.add_argument("--verifier", help="detection-verifier checkpoint for the network's boxes (default: the "
+                                           "shipped one; the truth double's boxes are not checked)")
+    parser.add_argument("--no-verifier", action="store_true", help="map with the network's own classes and scores")
     parser.add_argument("--json", dest="json_out", help="write the rows and the summary here")
     args = parser.parse_args(argv)
     if args.confirm_views < 0:
@@ -124,6 +131,11 @@ def main(argv: list[str] | None = None) -> int:
     from activescrew.active.commands import load_box_refiner
 
     refiner, refiner_label = load_box_refiner(args)
+    verifier, verifier_label = None, "none (truth double)"
+    if args.weights:
+        from activescrew.mapping.commands import load_verifier_option
+
+        verifier, verifier_label = load_verifier_option(args)
     if args.first_seed < 10_000:
         print("note: seeds below 10000 overlap the training packs", file=sys.stderr)
     label = (
@@ -136,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         row = run_pack(
             args.first_seed + i, args.weights, args.conf, args.look_past_views, refiner, args.flip_tta,
             args.pack_box_from_view, not args.no_occluded_box_fit, not args.no_plane_behind, args.confirm_views,
+            verifier,
         )
         rows.append(row)
         print(
@@ -149,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{'the box measured from an overview frame' if args.pack_box_from_view else 'the true surfaces'}, "
         f"cut boxes placed {'by their centre' if args.no_occluded_box_fit else 'by their uncut edges'}, "
         f"heads under their first plane {'left there' if args.no_plane_behind else 'placed on the plane behind'}, "
-        f"confirmation views <= {args.confirm_views}, "
+        f"confirmation views <= {args.confirm_views}, detection verifier: {verifier_label}, "
         f"{torch.get_num_threads()} torch threads\n"
     )
     print(
@@ -218,6 +231,7 @@ def main(argv: list[str] | None = None) -> int:
             json.dumps({"detector": label, "box_refiner": refiner_label, "torch_threads": torch.get_num_threads(),
                         "occluded_box_fit": not args.no_occluded_box_fit,
                         "plane_behind": not args.no_plane_behind, "confirm_views": args.confirm_views,
+                        "verifier": verifier_label,
                         "rows": rows, "summary": summary}, indent=1)
         )
     return 0

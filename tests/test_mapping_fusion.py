@@ -428,3 +428,27 @@ def test_view_angle_and_depth_are_those_of_the_pose():
     o = obs([0.1, 0.0, 0.0], 1, tilt=30.0)
     assert o.view_angle_deg == pytest.approx(30.0, abs=1e-9)
     assert o.depth_m == pytest.approx(0.3, abs=1e-9)
+
+
+def test_the_final_map_takes_the_verifiers_class_and_probability_and_drops_what_it_rejects():
+    from activescrew.mapping.fusion import verified_observations
+
+    p, q, r = np.array([0.6, 0.1, 0.12]), np.array([0.7, 0.1, 0.12]), np.array([0.8, 0.1, 0.12])
+    weak_real = replace(obs(p, 0, score=0.4), verified=("hex_screw", 0.95))  # a head the detector scored low
+    phantom = replace(obs(q, 0, score=0.9), verified=("hex_screw", 0.1))  # the detector sure, the verifier not
+    nut = replace(obs(r, 0, score=0.8), verified=("hex_nut", 0.9))  # another class
+    unchecked = obs(r + [0.05, 0, 0], 0, score=0.8)  # no verifier (the truth double): as it is
+    observations = [weak_real, phantom, nut, unchecked]
+    checked = verified_observations(observations, 0.5)
+    assert [(o.class_name, o.score) for o in checked] == [("hex_screw", 0.95), ("hex_nut", 0.9), ("hex_screw", 0.8)]
+    final = fuse(observations)
+    assert sorted((round(float(s.position_base_m[0]), 2), s.class_name) for s in final) == [
+        (0.6, "hex_screw"), (0.8, "hex_nut"), (0.85, "hex_screw")
+    ]
+    # off: the detector's own classes and scores (the weak head drops below 0.5, the phantom stays)
+    own = fuse(observations, FusionConfig(use_verifier=False))
+    assert sorted((round(float(s.position_base_m[0]), 2), s.class_name) for s in own) == [
+        (0.7, "hex_screw"), (0.8, "hex_screw"), (0.85, "hex_screw")
+    ]
+    with pytest.raises(ValueError, match="verified_min_score"):
+        FusionConfig(verified_min_score=1.0)

@@ -276,3 +276,56 @@ def test_real_cell_pack_box_view_without_a_frame_is_a_clear_error(monkeypatch):
         monkeypatch.setattr(cell.camera, "read", no_frame)
         with pytest.raises(SystemExit, match="--pack-box view: no frame from the camera: no frames for 5 s"):
             main(argv)
+
+
+class _VerdictDetector:
+    """The truth double, with a verifier's verdict beside each box: one screw's class swapped, the others
+    confirmed (what ``detection.verifier.VerifiedDetector.detect_rgbd`` returns)."""
+
+    def __init__(self, cell, target):
+        from activescrew.active.truth import SimTruthDetector
+
+        self.cell, self.truth, self.target = cell, SimTruthDetector(cell), target
+
+    def detect(self, rgb):
+        raise TypeError("needs depth")
+
+    def detect_rgbd(self, rgb, depth_m):
+        from dataclasses import replace
+
+        from activescrew.geometry.transforms import invert, transform_points
+
+        found = self.truth.detect(rgb)
+        p = transform_points(invert(self.cell.T_base_camera), self.target.position_base_m)
+        k = self.cell.intrinsics
+        u, v = k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy
+        other = {"hex_screw": "hex_nut", "hex_nut": "hex_screw"}
+        verdict = [
+            (other[name] if x1 <= u <= x2 and y1 <= v <= y2 else name, 0.9)
+            for (x1, y1, x2, y2), name in zip(found.boxes_xyxy, found.class_names, strict=True)
+        ]
+        return replace(found, verified=verdict)
+
+
+def test_the_final_map_takes_the_verifiers_verdict_and_the_scan_the_detectors():
+    from activescrew.mapping.fusion import FusionConfig, fuse
+    from activescrew.mapping.scan import MapConfig
+    from activescrew.mapping.simulation import map_simulated_pack
+    from activescrew.sim import SimCell
+
+    with SimCell(SEED) as cell:
+        target = cell.screws[0]
+        config = MapConfig(look_past_views=0)
+        result, _ = map_simulated_pack(cell, _VerdictDetector(cell, target), config)
+    assert result.observations and all(o.verified is not None for o in result.observations)
+    assert {o.source for o in result.observations} >= {"scan", "align"}  # both paths carry the verdict
+
+    def class_at(screws):
+        s = min(screws, key=lambda s: float(np.linalg.norm(s.position_base_m - target.position_base_m)))
+        assert np.linalg.norm(s.position_base_m - target.position_base_m) < 0.005
+        return s.class_name
+
+    swapped = {"hex_screw": "hex_nut", "hex_nut": "hex_screw"}[target.class_name]
+    assert class_at(result.screws) == swapped
+    own = fuse(list(result.observations), FusionConfig(use_verifier=False))
+    assert class_at(own) == target.class_name

@@ -25,6 +25,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("sim", "activescrew.sim.commands", "simulated cell: datasets and previews"),
     ("train", "activescrew.detection.commands", "train the YOLOX screw detector (LogPolar IoU)"),
     ("train-refiner", "activescrew.detection.commands", "train the box refiner that tightens boxes from RGB-D crops"),
+    ("train-verifier", "activescrew.detection.commands", "train the verifier that rescores boxes from RGB-D crops"),
     ("eval", "activescrew.detection.commands", "COCO mAP/mAP50/mAP75 of a detector checkpoint"),
     ("detect", "activescrew.detection.commands", "detect screws in images and draw the boxes"),
     ("export", "activescrew.detection.commands", "export a detector checkpoint to ONNX"),

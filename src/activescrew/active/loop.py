@@ -100,7 +100,17 @@ def as_detections(result: Any) -> Detections2D:
         scores=np.asarray(result.scores, dtype=np.float32).reshape(-1),
         labels=np.asarray(result.labels, dtype=np.int64).reshape(-1),
         class_names=list(result.class_names),
+        verified=None if getattr(result, "verified", None) is None else list(result.verified),
     )
+
+
+def detect_frame(detector: ScrewDetector, frame: RGBDFrame) -> Detections2D:
+    """``detector``'s boxes in ``frame``; a detector that also reads depth (``detect_rgbd(rgb, depth_m)``,
+    such as a verified one) gets the frame's depth."""
+    with_depth = getattr(detector, "detect_rgbd", None)
+    if with_depth is not None:
+        return as_detections(with_depth(frame.rgb, frame.depth_m))
+    return as_detections(detector.detect(frame.rgb))
 
 
 class ActiveScrewDetector:
@@ -225,7 +235,7 @@ class ActiveScrewDetector:
 
     def _detect(self, frame: RGBDFrame) -> tuple[Detections2D, float]:
         t0 = time.perf_counter()
-        detections = as_detections(self.detector.detect(frame.rgb))
+        detections = detect_frame(self.detector, frame)
         return detections, 1000 * (time.perf_counter() - t0)
 
     def _observe(self, index: int, previous_target: FloatArray | None, for_post: bool = False) -> IterationRecord:
@@ -567,6 +577,7 @@ class ActiveScrewDetector:
                     plane_inliers=int(fit.plane.inliers.sum()),
                     head_height_m=fit.head_height_m,
                     head_height_points=fit.head_height_points,
+                    verified=None if detections.verified is None else detections.verified[i],
                 )
             )
         record.timings_ms["post"] = 1000 * (time.perf_counter() - t0)

@@ -38,6 +38,8 @@ class Detections2D:
     scores: NDArray[np.float32]  # [K]
     labels: NDArray[np.int64]  # [K]
     class_names: list[str]  # [K]
+    # [K] the detection verifier's most likely class and its probability; None: no verifier checked them
+    verified: list[tuple[str, float]] | None = None
 
     def __len__(self) -> int:
         return int(len(self.labels))
@@ -57,6 +59,7 @@ class LocalizedScrew:
     plane_inliers: int  # inliers of the local background plane (0 when the target's plane was reused)
     head_height_m: float  # top of the screw part above its background plane, m
     head_height_points: int = 0  # depth points the height was taken from (0: no depth on the head)
+    verified: tuple[str, float] | None = None  # the detection verifier's class and probability, if one ran
 
     def to_json(self) -> dict[str, Any]:
         return {

@@ -314,3 +314,77 @@ def run_train_refiner(args: argparse.Namespace) -> int:
     run = Path(args.resume or cfg.out)
     print(f"box refiner: {run / 'best.safetensors'} (last epoch: {json.dumps(metrics)})")
     return 0
+
+
+def configure_train_verifier(parser: argparse.ArgumentParser) -> None:
+    from activescrew.detection.verifier_config import VerifierTrainConfig
+
+    d = VerifierTrainConfig(data=("unused",))
+    parser.add_argument("--data", nargs="+", help="simulator-format RGB-D dataset folder(s) (activescrew sim dataset)")
+    parser.add_argument("--val", nargs="*", default=[], help="held-out folder(s); default: a seeded 10 %% of --data")
+    parser.add_argument("--weights", help="detector whose boxes are checked (default: the shipped model)")
+    parser.add_argument("--out", default=d.out, help=f"run folder ({d.out})")
+    parser.add_argument("--epochs", type=int, default=None,
+                        help=f"epochs ({d.epochs}; with --resume: continue to this many)")
+    parser.add_argument("--batch-size", type=int, default=d.batch_size, help=f"samples per step ({d.batch_size})")
+    parser.add_argument("--lr", type=float, default=d.lr, help=f"AdamW peak learning rate ({d.lr})")
+    parser.add_argument("--detect-conf", type=float, default=d.detect_conf,
+                        help=f"detector boxes scoring at least this become samples ({d.detect_conf})")
+    parser.add_argument("--seed", type=int, default=d.seed, help=f"shuffling, flips and split seed ({d.seed})")
+    parser.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (0: torch's default)")
+    parser.add_argument("--resume", metavar="RUN", help="continue the run in this folder (its config.json)")
+
+
+def run_train_verifier(args: argparse.Namespace) -> int:
+    from activescrew.detection.verifier_config import VerifierConfig, VerifierTrainConfig
+    from activescrew.detection.verifier_train import train_verifier, with_epochs
+
+    if args.resume:
+        cfg_path = Path(args.resume) / "config.json"
+        if not cfg_path.is_file():
+            raise SystemExit(f"--resume {args.resume}: {cfg_path} not found")
+        cfg = with_epochs(VerifierTrainConfig.from_json(cfg_path.read_text()), args.epochs)
+        if args.threads:
+            cfg = replace(cfg, threads=args.threads)
+    else:
+        if not args.data:
+            raise SystemExit("train-verifier: give --data FOLDER [FOLDER ...] (or --resume RUN)")
+        try:
+            classes = _detector_classes(args.weights)
+            cfg = VerifierTrainConfig(
+                data=tuple(args.data),
+                val_data=tuple(args.val),
+                weights=args.weights,
+                out=args.out,
+                epochs=args.epochs or VerifierTrainConfig(data=("unused",)).epochs,
+                batch_size=args.batch_size,
+                lr=args.lr,
+                detect_conf=args.detect_conf,
+                seed=args.seed,
+                threads=args.threads,
+                verifier=VerifierConfig(class_names=classes),
+            )
+        except (FileNotFoundError, ValueError) as exc:
+            raise SystemExit(f"train-verifier: {exc}") from None
+    try:
+        metrics = train_verifier(cfg, resume=args.resume)
+    except (FileNotFoundError, ValueError) as exc:
+        raise SystemExit(f"train-verifier: {exc}") from None
+    run = Path(args.resume or cfg.out)
+    print(f"detection verifier: {run / 'best.safetensors'} (last epoch: {json.dumps(metrics)})")
+    return 0
+
+
+def _detector_classes(weights: str | None) -> tuple[str, ...]:
+    """The class names of a detector checkpoint (default: the shipped model), from its JSON sidecar."""
+    from activescrew.detection.checkpoint import _stem, read_sidecar
+    from activescrew.models import DEFAULT_WEIGHTS
+
+    path = Path(weights) if weights else DEFAULT_WEIGHTS
+    if path.suffix == ".onnx":
+        raise ValueError(f"--weights {path}: give the detector's .safetensors checkpoint, not an ONNX export")
+    meta = read_sidecar(_stem(path).with_suffix(".json"), "detector checkpoint")
+    names = meta.get("class_names")
+    if not isinstance(names, list) or not names:
+        raise ValueError(f"{_stem(path).with_suffix('.json')}: no class_names")
+    return tuple(str(n) for n in names)

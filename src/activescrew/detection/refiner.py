@@ -23,7 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from activescrew.detection.checkpoint import _atomic_write_bytes, _stem, read_sidecar
-from activescrew.detection.refiner_config import RefinerConfig
+from activescrew.detection.refiner_config import CropSpec, RefinerConfig
 
 FORMAT = "activescrew-box-refiner"
 FORMAT_VERSION = 1
@@ -60,7 +60,7 @@ def build_box_refiner(config: RefinerConfig | None = None) -> BoxRefinerNet:
 
 
 def crop_rgbd(
-    rgb: ArrayLike, depth_m: ArrayLike, boxes_xyxy: ArrayLike, config: RefinerConfig | None = None
+    rgb: ArrayLike, depth_m: ArrayLike, boxes_xyxy: ArrayLike, config: CropSpec | None = None
 ) -> NDArray[np.float32]:
     """Network inputs [N, 5, S, S] for boxes (xyxy edge coordinates, px) in an RGB image and its aligned depth (m).
 

@@ -4,7 +4,20 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Protocol
+
+
+class CropSpec(Protocol):
+    """What ``refiner.crop_rgbd`` reads of a network's config."""
+
+    @property
+    def crop_px(self) -> int: ...
+    @property
+    def context(self) -> float: ...
+    @property
+    def depth_unit_m(self) -> float: ...
+    @property
+    def depth_clip(self) -> float: ...
 
 
 @dataclass(frozen=True)

@@ -40,14 +40,15 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class _Image:
+class RGBDImage:
     rgb_path: Path
     depth_path: Path
     depth_scale_m: float
     truth_xyxy: np.ndarray  # [K, 4] visible truth boxes, px
+    truth_classes: tuple[str, ...] = ()  # [K] their COCO category names ("" where the file names none)
 
 
-def read_rgbd_dataset(folder: str | os.PathLike[str], min_visible: float) -> list[_Image]:
+def read_rgbd_dataset(folder: str | os.PathLike[str], min_visible: float) -> list[RGBDImage]:
     """The images of a simulator-format folder with their visible truth boxes; clear errors name the file."""
     root = Path(folder)
     ann_path, cam_path = root / "annotations.json", root / "cameras.json"
@@ -61,12 +62,16 @@ def read_rgbd_dataset(folder: str | os.PathLike[str], min_visible: float) -> lis
         raise ValueError(f"{root}: invalid JSON: {exc}") from exc
     if "depth_scale" not in cams:
         raise ValueError(f"{cam_path}: missing field 'depth_scale' (m per depth unit)")
+    categories = {int(c["id"]): str(c["name"]) for c in ann.get("categories", [])}
     by_image: dict[int, list[list[float]]] = {}
+    classes_by_image: dict[int, list[str]] = {}
     for a in ann.get("annotations", []):
         if float(a.get("visible_fraction", 1.0)) < min_visible:
             continue
         x, y, w, h = (float(v) for v in a["bbox"])
         by_image.setdefault(int(a["image_id"]), []).append([x, y, x + w, y + h])
+        # "" for a category the file does not name; only the verifier's training reads classes
+        classes_by_image.setdefault(int(a["image_id"]), []).append(categories.get(int(a.get("category_id", -1)), ""))
     out = []
     for im in ann.get("images", []):
         name = str(im["file_name"])
@@ -75,11 +80,12 @@ def read_rgbd_dataset(folder: str | os.PathLike[str], min_visible: float) -> lis
             if not f.is_file():
                 raise FileNotFoundError(f"{f} not found (listed in {ann_path})")
         truth = np.asarray(by_image.get(int(im["id"]), []), dtype=np.float64).reshape(-1, 4)
-        out.append(_Image(rgb, depth, float(cams["depth_scale"]), truth))
+        classes = tuple(classes_by_image.get(int(im["id"]), []))
+        out.append(RGBDImage(rgb, depth, float(cams["depth_scale"]), truth, classes))
     return out
 
 
-def _read_pair(image: _Image) -> tuple[np.ndarray, np.ndarray]:
+def read_rgbd_pair(image: RGBDImage) -> tuple[np.ndarray, np.ndarray]:
     bgr = cv2.imread(str(image.rgb_path), cv2.IMREAD_COLOR)
     depth = cv2.imread(str(image.depth_path), cv2.IMREAD_UNCHANGED)
     if bgr is None:
@@ -92,7 +98,7 @@ def _read_pair(image: _Image) -> tuple[np.ndarray, np.ndarray]:
 
 
 def build_samples(
-    detector: Any, images: list[_Image], cfg: RefinerTrainConfig, progress: bool = True
+    detector: Any, images: list[RGBDImage], cfg: RefinerTrainConfig, progress: bool = True
 ) -> dict[str, Tensor]:
     """Crops [N, 5, S, S] (float16), detector boxes [N, 4] and their truth boxes [N, 4] (px)."""
     from tqdm import tqdm
@@ -101,7 +107,7 @@ def build_samples(
     for image in tqdm(images, desc="refiner samples", unit="img", disable=not progress):
         if len(image.truth_xyxy) == 0:
             continue
-        rgb, depth = _read_pair(image)
+        rgb, depth = read_rgbd_pair(image)
         det = detector.detect(rgb)
         b = np.asarray(det.boxes_xyxy, dtype=np.float64).reshape(-1, 4)
         keep = np.asarray(det.scores, dtype=np.float64).reshape(-1) >= cfg.detect_conf
@@ -162,15 +168,16 @@ def evaluate_refiner(net: BoxRefinerNet, samples: dict[str, Tensor], batch_size:
     }
 
 
-def _lr(cfg: RefinerTrainConfig, it: int, per_epoch: int) -> float:
+def warmup_cosine_lr(peak_lr: float, epochs: int, it: int, per_epoch: int) -> float:
+    """Linear warm-up over the first epoch, then cosine decay to 0 at the end of ``epochs``."""
     warm = per_epoch
-    total = cfg.epochs * per_epoch
+    total = epochs * per_epoch
     if it < warm:
-        return cfg.lr * (it + 1) / warm
-    return 0.5 * cfg.lr * (1 + math.cos(math.pi * min(1.0, (it - warm) / max(1, total - warm))))
+        return peak_lr * (it + 1) / warm
+    return 0.5 * peak_lr * (1 + math.cos(math.pi * min(1.0, (it - warm) / max(1, total - warm))))
 
 
-def _cached_samples(path: Path, make: Any) -> dict[str, Tensor]:
+def cached_samples(path: Path, make: Any) -> dict[str, Tensor]:
     from safetensors.torch import load_file, save
 
     from activescrew.detection.checkpoint import _atomic_write_bytes
@@ -227,10 +234,10 @@ def train_refiner(
         n_val = max(1, round(cfg.val_fraction * len(train_images))) if cfg.val_fraction > 0 else 0
         val_images = [train_images[i] for i in order[:n_val]]
         train_images = [train_images[i] for i in order[n_val:]]
-    train = _cached_samples(
+    train = cached_samples(
         run / "samples_train.safetensors", lambda: build_samples(samples_detector(), train_images, cfg, progress)
     )
-    val = _cached_samples(
+    val = cached_samples(
         run / "samples_val.safetensors", lambda: build_samples(samples_detector(), val_images, cfg, progress)
     )
     if len(train["boxes"]) == 0:
@@ -273,7 +280,7 @@ def train_refiner(
             if flips[1] < 0.5:
                 x, y = _flip(x, y, horizontal=False)
             for group in opt.param_groups:
-                group["lr"] = _lr(cfg, it, per_epoch)
+                group["lr"] = warmup_cosine_lr(cfg.lr, cfg.epochs, it, per_epoch)
             loss = nn.functional.smooth_l1_loss(net(x), y, beta=cfg.beta)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -288,7 +295,7 @@ def train_refiner(
         if score > best:
             best = score
             save_refiner(run / "best", net, {**meta, "epoch": epoch + 1, "metrics": metrics})
-        _write_history(run / "history.csv", history)
+        write_history(run / "history.csv", history)
         opt_tensors, opt_scalars = optimizer_to_flat(opt)
         save_state(
             run,
@@ -308,7 +315,7 @@ def train_refiner(
     return metrics
 
 
-def _write_history(path: Path, rows: list[dict[str, Any]]) -> None:
+def write_history(path: Path, rows: list[dict[str, Any]]) -> None:
     keys = list(rows[-1])
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     with open(tmp, "w", newline="") as f:

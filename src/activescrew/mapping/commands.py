@@ -16,6 +16,7 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
     # off: in the map's many oblique scan views the mirrored pass's extra boxes cost precision
     add_detector_options(parser, flip_tta=False)
     add_box_refiner_options(parser)
+    add_verifier_options(parser)
     parser.add_argument(
         "--pack-box",
         help="pack bounding box in the base frame, 'xmin,ymin,zmin,xmax,ymax,zmax' in m, or 'view': measure "
@@ -50,6 +51,54 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
                              f"direction of its best detection (default {confirm_default}; 0 = off)")
     parser.add_argument("--json", dest="json_out", help="write map.json here")
     parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder")
+
+
+def add_verifier_options(parser: argparse.ArgumentParser) -> None:
+    """--verifier and --no-verifier: what rescores the network's boxes in the map's views."""
+    parser.add_argument(
+        "--verifier", metavar="PATH",
+        help="detection verifier checkpoint (`activescrew train-verifier`) that rescores every network box "
+             "from its RGB-D crop; default: the shipped one (not used with --truth-detector)",
+    )
+    parser.add_argument("--no-verifier", action="store_true",
+                        help="map with the network's own boxes and scores")
+
+
+def load_verifier_option(args: argparse.Namespace) -> tuple[Any, str]:
+    """The detection verifier the options ask for (None: --no-verifier, or none shipped) and its path,
+    or SystemExit naming a bad path."""
+    if getattr(args, "no_verifier", False):
+        return None, "none"
+    from activescrew.models import DEFAULT_VERIFIER
+
+    choice = getattr(args, "verifier", None)
+    path = Path(choice) if choice else DEFAULT_VERIFIER
+    if not path.exists() and not path.with_suffix(".safetensors").exists():
+        if choice:
+            raise SystemExit(f"--verifier {choice}: not found (train one with `activescrew train-verifier`)")
+        return None, "none"
+    from activescrew.detection.verifier import DetectionVerifier
+
+    try:
+        return DetectionVerifier.from_checkpoint(path), str(path)
+    except (FileNotFoundError, ValueError) as exc:
+        raise SystemExit(f"--verifier: {exc}") from None
+
+
+def with_verifier(args: argparse.Namespace, detector: Any, label: str) -> tuple[Any, str]:
+    """``detector`` wrapped in the verifier the options ask for, and its label (SystemExit naming a bad path)."""
+    verifier, path = load_verifier_option(args)
+    if verifier is None:
+        return detector, label
+    from activescrew.detection.verifier import VerifiedDetector
+
+    names = getattr(detector, "class_names", None)
+    if names is not None and list(names) != list(verifier.config.class_names):
+        raise SystemExit(
+            f"--verifier {path}: trained for the classes {list(verifier.config.class_names)}, the detector has "
+            f"{list(names)}"
+        )
+    return VerifiedDetector(detector, verifier), f"{label}, boxes rescored by the detection verifier {path}"
 
 
 def _outputs(
@@ -154,7 +203,7 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
         else:
             from activescrew.active.commands import load_detector
 
-            detector, label = load_detector(args.weights, args.conf, args.flip_tta)
+            detector, label = with_verifier(args, *load_detector(args.weights, args.conf, args.flip_tta))
         refiner, _ = load_box_refiner(args)
         result, truth = map_simulated_pack(
             cell, detector, config, progress=print, box_refiner=refiner, patches=patches
@@ -239,7 +288,7 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
 
     limits = SafetyLimits.from_file(args.limits) if args.limits else SafetyLimits()
     print(limits.describe())
-    detector, label = load_detector(args.weights, args.conf, args.flip_tta)
+    detector, label = with_verifier(args, *load_detector(args.weights, args.conf, args.flip_tta))
     refiner, _ = load_box_refiner(args)  # before connecting: a bad path fails with the arm untouched
     arm = URArm(URConfig(host=args.host, hand_eye_file=Path(args.hand_eye), limits=limits))
     camera = RealSenseCamera(RealSenseConfig())

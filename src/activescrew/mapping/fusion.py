@@ -83,6 +83,12 @@ class FusionConfig:
     # stays (then the more confident); 0 = off.
     # The association radius: no two real screws of a pack are this close (chosen on packs 11000-11019), m
     final_duplicate_radius_m: float = 0.010
+    # Observations a detection verifier checked (Observation.verified) take its class and probability
+    # as class and score, and are dropped when that probability is below verified_min_score; the scan
+    # fuses with the detector's own (mapping.scan: dropping steep true boxes there loses the alignments
+    # that show those screws best)
+    use_verifier: bool = True
+    verified_min_score: float = 0.5  # ...(chosen on recorded development maps 11000-11019), -
 
     def __post_init__(self) -> None:
         if self.associate_radius_m <= 0 or self.associate_radius_other_class_m <= 0:
@@ -116,7 +122,7 @@ class FusionConfig:
                 "FusionConfig: need 0 < max_view_angle_deg <= steep_only_max_view_angle_deg <= 90 (deg), got "
                 f"{self.max_view_angle_deg} and {self.steep_only_max_view_angle_deg}"
             )
-        for name in ("min_confidence", "scan_min_confidence", "weak_mean_score"):
+        for name in ("min_confidence", "scan_min_confidence", "weak_mean_score", "verified_min_score"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"FusionConfig.{name} must be in [0, 1), got {getattr(self, name)}")
 
@@ -137,6 +143,7 @@ class Observation:
     box_xyxy: FloatArray | None = None  # [4] the detection's box, px (edge coordinates)
     intrinsics: Intrinsics | None = None  # of the view, to project other estimates into the box
     head_height_m: float | None = None  # raised part above the local plane, m; None: no depth on it
+    verified: tuple[str, float] | None = None  # the detection verifier's class and probability; None: unchecked
 
     # Cached: fusion asks for both many times per observation, and the fields never change (frozen).
     @cached_property
@@ -458,6 +465,8 @@ def fuse(
     where no fused screw lies within the association radius.
     """
     cfg = config or FusionConfig()
+    if cfg.use_verifier:
+        observations = verified_observations(observations, cfg.verified_min_score)
     screws = _fuse_up_to(observations, cfg, views)
     if cfg.steep_only_max_view_angle_deg <= cfg.max_view_angle_deg:
         return screws
@@ -468,6 +477,18 @@ def fuse(
         if _seen_well_only_steeply(s, cfg.max_view_angle_deg)
         and all(float(np.linalg.norm(s.position_base_m - k.position_base_m)) > cfg.associate_radius_m for k in screws)
     ]
+
+
+def verified_observations(observations: list[Observation], min_score: float) -> list[Observation]:
+    """Checked observations with the verifier's class and probability as class and score, without those
+    it gives less than ``min_score``; unchecked ones as they are."""
+    out = []
+    for o in observations:
+        if o.verified is None:
+            out.append(o)
+        elif o.verified[1] >= min_score:
+            out.append(replace(o, class_name=o.verified[0], score=float(o.verified[1])))
+    return out
 
 
 def _seen_well_only_steeply(screw: FusedScrew, max_view_angle_deg: float) -> bool:

@@ -32,7 +32,7 @@ from activescrew.active.localize import (
     plausible_head_height,
     refit_plane_behind,
 )
-from activescrew.active.loop import ActiveScrewDetector, BoxRefiner, ScrewDetector, as_detections
+from activescrew.active.loop import ActiveScrewDetector, BoxRefiner, ScrewDetector, detect_frame
 from activescrew.active.records import LoopResult
 from activescrew.geometry.plane import PlaneFitError
 from activescrew.geometry.transforms import (
@@ -431,7 +431,8 @@ class PackMapper:
         t0 = time.perf_counter()
         unfiltered = fuse(
             self.observations,
-            replace(cfg.fusion, min_confidence=0.0, min_views_all_unreliable=1, weak_mean_score=0.0),
+            replace(cfg.fusion, min_confidence=0.0, min_views_all_unreliable=1, weak_mean_score=0.0,
+                    use_verifier=cfg.fusion.use_verifier and not cfg.confirm.unverified_candidates),
             self.view_records,
         )
         candidates = self._nearest_first(confirmation_candidates(unfiltered, self._fuse(), cfg.confirm))
@@ -663,7 +664,7 @@ class PackMapper:
             frame.T_base_camera if frame.T_base_camera is not None else self.meter.camera_pose(), float
         )
         t1 = time.perf_counter()
-        detections = as_detections(self.detector.detect(frame.rgb))
+        detections = detect_frame(self.detector, frame)
         t2 = time.perf_counter()
         view_id = self._new_view(phase, frame, T, len(detections))
         for i, box in enumerate(detections.boxes_xyxy):
@@ -708,6 +709,7 @@ class PackMapper:
                     box_xyxy=np.asarray(box, dtype=float),
                     intrinsics=frame.intrinsics,
                     head_height_m=fit.head_height_m if fit.head_height_points else None,
+                    verified=None if detections.verified is None else detections.verified[i],
                 )
             )
         t3 = time.perf_counter()
@@ -732,6 +734,7 @@ class PackMapper:
                 weak_mean_score=0.0,
                 final_duplicate_radius_m=0.0,
                 head_class_factor=1.0,
+                use_verifier=False,
             )
             screws = fuse(self.observations, cfg)
         self.perception_ms["fusion"] += 1000 * (time.perf_counter() - t0)
@@ -848,6 +851,7 @@ class PackMapper:
                     box_xyxy=np.asarray(s.box_xyxy, dtype=float),
                     intrinsics=result.post_frame.intrinsics,
                     head_height_m=s.head_height_m if s.head_height_points else None,
+                    verified=s.verified,
                 )
             )
         return result

@@ -7,3 +7,5 @@ MODELS_DIR = Path(__file__).resolve().parent
 DEFAULT_WEIGHTS = MODELS_DIR / "yolox_nano_sim.safetensors"
 # The default box refiner: tightens the post-detection boxes of that detector from RGB-D crops.
 DEFAULT_BOX_REFINER = MODELS_DIR / "box_refiner_sim.safetensors"
+# The default detection verifier: rescores that detector's boxes in the map's views from RGB-D crops.
+DEFAULT_VERIFIER = MODELS_DIR / "verifier_sim.safetensors"
