@@ -10,6 +10,7 @@ import logging
 import os
 import re
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -227,3 +228,44 @@ def load_official_checkpoint(
         message = f"{Path(path).name}: all {len(state)} tensors loaded into {model_name}"
     report = OfficialLoadReport(str(path), model_name, ckpt_classes, num_classes, reinit, message)
     return model.eval(), report
+
+
+def save_crop_net(
+    path_stem: str | os.PathLike[str], net: nn.Module, config: Any, meta: dict[str, Any], fmt: str, version: int
+) -> tuple[Path, Path]:
+    """Write a small second-stage network as ``<stem>.safetensors`` and ``<stem>.json`` (``meta``, its
+    format and its config dataclass), each atomically; the box refiner's and the verifier's layout."""
+    from dataclasses import asdict
+
+    from safetensors.torch import save
+
+    stem = _stem(path_stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    info = {**meta, "format": fmt, "format_version": version, "config": asdict(config)}
+    tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    weights, sidecar = stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+    _atomic_write_bytes(weights, save(tensors, metadata={"format": fmt}))
+    _atomic_write_bytes(sidecar, (json.dumps(info, indent=2, sort_keys=True) + "\n").encode())
+    return weights, sidecar
+
+
+def load_crop_net(
+    path: str | os.PathLike[str], fmt: str, what: str, build: Callable[[dict[str, Any]], nn.Module]
+) -> tuple[nn.Module, dict[str, Any]]:
+    """A network saved by ``save_crop_net`` in format ``fmt`` (eval mode) and its metadata; ``build``
+    makes the empty network from the saved config dict; errors name the file and ``what`` it should be."""
+    from safetensors.torch import load_file
+
+    stem = _stem(path)
+    sidecar, weights = stem.with_suffix(".json"), stem.with_suffix(".safetensors")
+    meta = read_sidecar(sidecar, f"{what} file")
+    if not weights.is_file():
+        raise FileNotFoundError(f"{what} file {weights} not found")
+    if meta.get("format") != fmt:
+        raise ValueError(f"{sidecar}: format is {meta.get('format')!r}, expected {fmt!r} (a {what})")
+    net = build(dict(meta.get("config", {})))
+    try:
+        net.load_state_dict(load_file(str(weights)), strict=True)
+    except RuntimeError as exc:
+        raise ValueError(f"{weights}: does not match the {what} described in {sidecar}: {exc}") from exc
+    return net.eval(), meta

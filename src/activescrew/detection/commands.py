@@ -265,10 +265,14 @@ def run_export(args: argparse.Namespace) -> int:
 def configure_train_refiner(parser: argparse.ArgumentParser) -> None:
     from activescrew.detection.refiner_config import RefinerTrainConfig
 
-    d = RefinerTrainConfig(data=("unused",))
+    _add_crop_training_options(parser, RefinerTrainConfig(data=("unused",)), "refined")
+
+
+def _add_crop_training_options(parser: argparse.ArgumentParser, d: Any, verb: str) -> None:
+    """The options `train-refiner` and `train-verifier` share; ``d`` is the default training config."""
     parser.add_argument("--data", nargs="+", help="simulator-format RGB-D dataset folder(s) (activescrew sim dataset)")
     parser.add_argument("--val", nargs="*", default=[], help="held-out folder(s); default: a seeded 10 %% of --data")
-    parser.add_argument("--weights", help="detector whose boxes are refined (default: the shipped model)")
+    parser.add_argument("--weights", help=f"detector whose boxes are {verb} (default: the shipped model)")
     parser.add_argument("--out", default=d.out, help=f"run folder ({d.out})")
     parser.add_argument("--epochs", type=int, default=None,
                         help=f"epochs ({d.epochs}; with --resume: continue to this many)")
@@ -281,32 +285,39 @@ def configure_train_refiner(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", metavar="RUN", help="continue the run in this folder (its config.json)")
 
 
-def run_train_refiner(args: argparse.Namespace) -> int:
-    from activescrew.detection.refiner_config import RefinerTrainConfig
-    from activescrew.detection.refiner_train import train_refiner, with_epochs
-
+def _crop_training_config(args: argparse.Namespace, cls: Any, command: str, **extra: Any) -> Any:
+    """The training config of `train-refiner` / `train-verifier` (``cls``) from the options, or the
+    resumed run's own with a new epoch count and thread count."""
     if args.resume:
         cfg_path = Path(args.resume) / "config.json"
         if not cfg_path.is_file():
             raise SystemExit(f"--resume {args.resume}: {cfg_path} not found")
-        cfg = with_epochs(RefinerTrainConfig.from_json(cfg_path.read_text()), args.epochs)
-        if args.threads:
-            cfg = replace(cfg, threads=args.threads)
-    else:
-        if not args.data:
-            raise SystemExit("train-refiner: give --data FOLDER [FOLDER ...] (or --resume RUN)")
-        cfg = RefinerTrainConfig(
-            data=tuple(args.data),
-            val_data=tuple(args.val),
-            weights=args.weights,
-            out=args.out,
-            epochs=args.epochs or RefinerTrainConfig(data=("unused",)).epochs,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            detect_conf=args.detect_conf,
-            seed=args.seed,
-            threads=args.threads,
-        )
+        cfg = cls.from_json(cfg_path.read_text())
+        if args.epochs is not None:
+            cfg = replace(cfg, epochs=args.epochs)
+        return replace(cfg, threads=args.threads) if args.threads else cfg
+    if not args.data:
+        raise SystemExit(f"{command}: give --data FOLDER [FOLDER ...] (or --resume RUN)")
+    return cls(
+        data=tuple(args.data),
+        val_data=tuple(args.val),
+        weights=args.weights,
+        out=args.out,
+        epochs=args.epochs or cls(data=("unused",)).epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        detect_conf=args.detect_conf,
+        seed=args.seed,
+        threads=args.threads,
+        **extra,
+    )
+
+
+def run_train_refiner(args: argparse.Namespace) -> int:
+    from activescrew.detection.refiner_config import RefinerTrainConfig
+    from activescrew.detection.refiner_train import train_refiner
+
+    cfg = _crop_training_config(args, RefinerTrainConfig, "train-refiner")
     try:
         metrics = train_refiner(cfg, resume=args.resume)
     except (FileNotFoundError, ValueError) as exc:
@@ -319,53 +330,18 @@ def run_train_refiner(args: argparse.Namespace) -> int:
 def configure_train_verifier(parser: argparse.ArgumentParser) -> None:
     from activescrew.detection.verifier_config import VerifierTrainConfig
 
-    d = VerifierTrainConfig(data=("unused",))
-    parser.add_argument("--data", nargs="+", help="simulator-format RGB-D dataset folder(s) (activescrew sim dataset)")
-    parser.add_argument("--val", nargs="*", default=[], help="held-out folder(s); default: a seeded 10 %% of --data")
-    parser.add_argument("--weights", help="detector whose boxes are checked (default: the shipped model)")
-    parser.add_argument("--out", default=d.out, help=f"run folder ({d.out})")
-    parser.add_argument("--epochs", type=int, default=None,
-                        help=f"epochs ({d.epochs}; with --resume: continue to this many)")
-    parser.add_argument("--batch-size", type=int, default=d.batch_size, help=f"samples per step ({d.batch_size})")
-    parser.add_argument("--lr", type=float, default=d.lr, help=f"AdamW peak learning rate ({d.lr})")
-    parser.add_argument("--detect-conf", type=float, default=d.detect_conf,
-                        help=f"detector boxes scoring at least this become samples ({d.detect_conf})")
-    parser.add_argument("--seed", type=int, default=d.seed, help=f"shuffling, flips and split seed ({d.seed})")
-    parser.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (0: torch's default)")
-    parser.add_argument("--resume", metavar="RUN", help="continue the run in this folder (its config.json)")
+    _add_crop_training_options(parser, VerifierTrainConfig(data=("unused",)), "checked")
 
 
 def run_train_verifier(args: argparse.Namespace) -> int:
     from activescrew.detection.verifier_config import VerifierConfig, VerifierTrainConfig
-    from activescrew.detection.verifier_train import train_verifier, with_epochs
+    from activescrew.detection.verifier_train import train_verifier
 
-    if args.resume:
-        cfg_path = Path(args.resume) / "config.json"
-        if not cfg_path.is_file():
-            raise SystemExit(f"--resume {args.resume}: {cfg_path} not found")
-        cfg = with_epochs(VerifierTrainConfig.from_json(cfg_path.read_text()), args.epochs)
-        if args.threads:
-            cfg = replace(cfg, threads=args.threads)
-    else:
-        if not args.data:
-            raise SystemExit("train-verifier: give --data FOLDER [FOLDER ...] (or --resume RUN)")
-        try:
-            classes = _detector_classes(args.weights)
-            cfg = VerifierTrainConfig(
-                data=tuple(args.data),
-                val_data=tuple(args.val),
-                weights=args.weights,
-                out=args.out,
-                epochs=args.epochs or VerifierTrainConfig(data=("unused",)).epochs,
-                batch_size=args.batch_size,
-                lr=args.lr,
-                detect_conf=args.detect_conf,
-                seed=args.seed,
-                threads=args.threads,
-                verifier=VerifierConfig(class_names=classes),
-            )
-        except (FileNotFoundError, ValueError) as exc:
-            raise SystemExit(f"train-verifier: {exc}") from None
+    try:
+        extra = {} if args.resume else {"verifier": VerifierConfig(class_names=_detector_classes(args.weights))}
+    except (FileNotFoundError, ValueError) as exc:
+        raise SystemExit(f"train-verifier: {exc}") from None
+    cfg = _crop_training_config(args, VerifierTrainConfig, "train-verifier", **extra)
     try:
         metrics = train_verifier(cfg, resume=args.resume)
     except (FileNotFoundError, ValueError) as exc:

@@ -10,9 +10,8 @@ that detector's errors.
 
 from __future__ import annotations
 
-import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +21,7 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
-from activescrew.detection.checkpoint import _atomic_write_bytes, _stem, read_sidecar
+from activescrew.detection.checkpoint import load_crop_net, save_crop_net
 from activescrew.detection.refiner_config import CropSpec, RefinerConfig
 
 FORMAT = "activescrew-box-refiner"
@@ -34,21 +33,30 @@ def _block(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
+def crop_features(widths: tuple[int, int, int]) -> nn.Sequential:
+    """[N, 5, S, S] crops -> [N, widths[2], S / 8, S / 8]: three stages of two 3x3 conv blocks and a max-pool
+    (the box refiner's and the detection verifier's trunk)."""
+    w1, w2, w3 = widths
+    return nn.Sequential(
+        _block(CHANNELS, w1), _block(w1, w1), nn.MaxPool2d(2),
+        _block(w1, w2), _block(w2, w2), nn.MaxPool2d(2),
+        _block(w2, w3), _block(w3, w3), nn.MaxPool2d(2),
+    )
+
+
 class BoxRefinerNet(nn.Module):
     """[N, 5, S, S] crops -> [N, 4] edge offsets (x1, y1, x2, y2) as fractions of box width/height."""
 
     def __init__(self, config: RefinerConfig | None = None) -> None:
         super().__init__()
         self.config = cfg = config or RefinerConfig()
-        w1, w2, w3 = cfg.widths
-        self.features = nn.Sequential(
-            _block(CHANNELS, w1), _block(w1, w1), nn.MaxPool2d(2),
-            _block(w1, w2), _block(w2, w2), nn.MaxPool2d(2),
-            _block(w2, w3), _block(w3, w3), nn.MaxPool2d(2),
-        )
+        self.features = crop_features(cfg.widths)
         side = cfg.crop_px // 8
         self.head = nn.Sequential(
-            nn.Flatten(), nn.Linear(w3 * side * side, cfg.hidden), nn.ReLU(inplace=True), nn.Linear(cfg.hidden, 4)
+            nn.Flatten(),
+            nn.Linear(cfg.widths[2] * side * side, cfg.hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(cfg.hidden, 4),
         )
 
     def forward(self, crops: torch.Tensor) -> torch.Tensor:
@@ -161,32 +169,11 @@ class BoxRefiner:
 
 def save_refiner(path_stem: str | os.PathLike[str], net: BoxRefinerNet, meta: dict[str, Any]) -> tuple[Path, Path]:
     """Write ``<stem>.safetensors`` and ``<stem>.json`` (config + ``meta``), each atomically."""
-    from safetensors.torch import save
-
-    stem = _stem(path_stem)
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    info = {**meta, "format": FORMAT, "format_version": FORMAT_VERSION, "config": asdict(net.config)}
-    tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    weights, sidecar = stem.with_suffix(".safetensors"), stem.with_suffix(".json")
-    _atomic_write_bytes(weights, save(tensors, metadata={"format": FORMAT}))
-    _atomic_write_bytes(sidecar, (json.dumps(info, indent=2, sort_keys=True) + "\n").encode())
-    return weights, sidecar
+    return save_crop_net(path_stem, net, net.config, meta, FORMAT, FORMAT_VERSION)
 
 
 def load_refiner(path: str | os.PathLike[str]) -> tuple[BoxRefinerNet, dict[str, Any]]:
     """A refiner saved by ``save_refiner`` (eval mode) and its metadata; no pickle is read."""
-    from safetensors.torch import load_file
-
-    stem = _stem(path)
-    sidecar, weights = stem.with_suffix(".json"), stem.with_suffix(".safetensors")
-    meta = read_sidecar(sidecar, "box refiner file")
-    if not weights.is_file():
-        raise FileNotFoundError(f"box refiner file {weights} not found")
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{sidecar}: format is {meta.get('format')!r}, expected {FORMAT!r} (a box refiner)")
-    net = build_box_refiner(RefinerConfig.from_dict(dict(meta.get("config", {}))))
-    try:
-        net.load_state_dict(load_file(str(weights)), strict=True)
-    except RuntimeError as exc:
-        raise ValueError(f"{weights}: does not match the refiner described in {sidecar}: {exc}") from exc
-    return net.eval(), meta
+    net, meta = load_crop_net(path, FORMAT, "box refiner", lambda d: build_box_refiner(RefinerConfig.from_dict(d)))
+    assert isinstance(net, BoxRefinerNet)
+    return net, meta

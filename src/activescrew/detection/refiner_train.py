@@ -15,7 +15,7 @@ import json
 import logging
 import math
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -204,41 +204,8 @@ def train_refiner(
     """
     from tqdm import tqdm
 
-    from activescrew.detection.engine.trainer import (
-        load_state,
-        optimizer_from_flat,
-        optimizer_to_flat,
-        save_state,
-    )
-
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    run = Path(resume) if resume is not None else Path(cfg.out)
-    run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(cfg.to_json() + "\n")
-
-    @functools.cache
-    def samples_detector() -> Any:  # loaded only when a sample cache is missing
-        if detector is not None:
-            return detector
-        from activescrew.detection.detector import Detector
-        from activescrew.models import DEFAULT_WEIGHTS
-
-        return Detector.from_checkpoint(cfg.weights or DEFAULT_WEIGHTS, conf_threshold=cfg.detect_conf)
-
-    train_images = [im for folder in cfg.data for im in read_rgbd_dataset(folder, cfg.min_visible)]
-    if cfg.val_data:
-        val_images = [im for folder in cfg.val_data for im in read_rgbd_dataset(folder, cfg.min_visible)]
-    else:
-        order = np.random.default_rng(cfg.seed).permutation(len(train_images))
-        n_val = max(1, round(cfg.val_fraction * len(train_images))) if cfg.val_fraction > 0 else 0
-        val_images = [train_images[i] for i in order[:n_val]]
-        train_images = [train_images[i] for i in order[n_val:]]
-    train = cached_samples(
-        run / "samples_train.safetensors", lambda: build_samples(samples_detector(), train_images, cfg, progress)
-    )
-    val = cached_samples(
-        run / "samples_val.safetensors", lambda: build_samples(samples_detector(), val_images, cfg, progress)
+    run, train, val = prepare_crop_run(
+        cfg, resume, detector, cfg.min_visible, lambda det, images: build_samples(det, images, cfg, progress)
     )
     if len(train["boxes"]) == 0:
         raise ValueError(f"no training samples: the detector matched no truth box in {', '.join(cfg.data)}")
@@ -250,11 +217,7 @@ def train_refiner(
     start, it, best = 0, 0, -1.0
     history: list[dict[str, Any]] = []
     if resume is not None and (run / "state").is_dir():
-        tensors, scalars = load_state(run)
-        net.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-        optimizer_from_flat(opt, tensors, scalars["optimizer"])
-        start, it, best = int(scalars["epoch"]) + 1, int(scalars["iteration"]), float(scalars["best"])
-        history = list(scalars.get("history", []))
+        start, it, best, history = resume_training_state(run, net, opt)
     targets = target_offsets(train["boxes"], train["truth"])
     meta = {
         "detector": cfg.weights or "shipped model",
@@ -295,14 +258,7 @@ def train_refiner(
         if score > best:
             best = score
             save_refiner(run / "best", net, {**meta, "epoch": epoch + 1, "metrics": metrics})
-        write_history(run / "history.csv", history)
-        opt_tensors, opt_scalars = optimizer_to_flat(opt)
-        save_state(
-            run,
-            epoch,
-            {**{f"model.{k}": v for k, v in net.state_dict().items()}, **opt_tensors},
-            {"epoch": epoch, "iteration": it, "best": best, "optimizer": opt_scalars, "history": history},
-        )
+        save_training_state(run, epoch, net, opt, it, best, history)
         if progress:
             print(
                 f"epoch {epoch + 1}/{cfg.epochs}: loss {metrics['loss']:.4f}, val IoU>=0.75 "
@@ -315,6 +271,72 @@ def train_refiner(
     return metrics
 
 
+def prepare_crop_run(
+    cfg: Any, resume: str | os.PathLike[str] | None, detector: Any, min_visible: float,
+    build: Any,
+) -> tuple[Path, dict[str, Tensor], dict[str, Tensor]]:
+    """The run folder (its config.json written) and the training and validation samples of a small
+    network's run (``cfg``: a RefinerTrainConfig or VerifierTrainConfig), from the cache when there is
+    one, else by ``build(detector, images)`` (the detector loaded only then)."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    run = Path(resume) if resume is not None else Path(cfg.out)
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(cfg.to_json() + "\n")
+
+    @functools.cache
+    def samples_detector() -> Any:
+        if detector is not None:
+            return detector
+        from activescrew.detection.detector import Detector
+        from activescrew.models import DEFAULT_WEIGHTS
+
+        return Detector.from_checkpoint(cfg.weights or DEFAULT_WEIGHTS, conf_threshold=cfg.detect_conf)
+
+    train_images = [im for folder in cfg.data for im in read_rgbd_dataset(folder, min_visible)]
+    if cfg.val_data:
+        val_images = [im for folder in cfg.val_data for im in read_rgbd_dataset(folder, min_visible)]
+    else:
+        order = np.random.default_rng(cfg.seed).permutation(len(train_images))
+        n_val = max(1, round(cfg.val_fraction * len(train_images))) if cfg.val_fraction > 0 else 0
+        val_images = [train_images[i] for i in order[:n_val]]
+        train_images = [train_images[i] for i in order[n_val:]]
+    train = cached_samples(run / "samples_train.safetensors", lambda: build(samples_detector(), train_images))
+    val = cached_samples(run / "samples_val.safetensors", lambda: build(samples_detector(), val_images))
+    return run, train, val
+
+
+def resume_training_state(
+    run: Path, net: nn.Module, opt: torch.optim.Optimizer
+) -> tuple[int, int, float, list[dict[str, Any]]]:
+    """Load the last epoch's state of a small network's run into ``net`` and ``opt``; returns the next
+    epoch, the iteration, the best score so far and the metrics history."""
+    from activescrew.detection.engine.trainer import load_state, optimizer_from_flat
+
+    tensors, scalars = load_state(run)
+    net.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    optimizer_from_flat(opt, tensors, scalars["optimizer"])
+    history = list(scalars.get("history", []))
+    return int(scalars["epoch"]) + 1, int(scalars["iteration"]), float(scalars["best"]), history
+
+
+def save_training_state(
+    run: Path, epoch: int, net: nn.Module, opt: torch.optim.Optimizer, it: int, best: float,
+    history: list[dict[str, Any]],
+) -> None:
+    """The resumable state after ``epoch`` (weights, optimizer, counters) and ``history.csv``, atomically."""
+    from activescrew.detection.engine.trainer import optimizer_to_flat, save_state
+
+    write_history(run / "history.csv", history)
+    opt_tensors, opt_scalars = optimizer_to_flat(opt)
+    save_state(
+        run,
+        epoch,
+        {**{f"model.{k}": v for k, v in net.state_dict().items()}, **opt_tensors},
+        {"epoch": epoch, "iteration": it, "best": best, "optimizer": opt_scalars, "history": history},
+    )
+
+
 def write_history(path: Path, rows: list[dict[str, Any]]) -> None:
     keys = list(rows[-1])
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -324,7 +346,3 @@ def write_history(path: Path, rows: list[dict[str, Any]]) -> None:
         writer.writerows(rows)
     os.replace(tmp, path)
 
-
-def with_epochs(cfg: RefinerTrainConfig, epochs: int | None) -> RefinerTrainConfig:
-    """The run's config with a new epoch count (a longer resume)."""
-    return cfg if epochs is None else replace(cfg, epochs=epochs)

@@ -11,9 +11,8 @@ detector's mistakes.
 
 from __future__ import annotations
 
-import json
 import os
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,17 +21,13 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
-from activescrew.detection.checkpoint import _atomic_write_bytes, _stem, read_sidecar
+from activescrew.detection.checkpoint import load_crop_net, save_crop_net
 from activescrew.detection.detector import DetectionResult
-from activescrew.detection.refiner import CHANNELS, crop_rgbd
+from activescrew.detection.refiner import crop_features, crop_rgbd
 from activescrew.detection.verifier_config import VerifierConfig
 
 FORMAT = "activescrew-detection-verifier"
 FORMAT_VERSION = 1
-
-
-def _block(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
 class DetectionVerifierNet(nn.Module):
@@ -41,16 +36,13 @@ class DetectionVerifierNet(nn.Module):
     def __init__(self, config: VerifierConfig | None = None) -> None:
         super().__init__()
         self.config = cfg = config or VerifierConfig()
-        w1, w2, w3 = cfg.widths
-        self.features = nn.Sequential(
-            _block(CHANNELS, w1), _block(w1, w1), nn.MaxPool2d(2),
-            _block(w1, w2), _block(w2, w2), nn.MaxPool2d(2),
-            _block(w2, w3), _block(w3, w3), nn.MaxPool2d(2),
-        )
+        self.features = crop_features(cfg.widths)
         side = cfg.crop_px // 8
         n = len(cfg.class_names)
         self.head = nn.Sequential(
-            nn.Linear(w3 * side * side + 3 + n, cfg.hidden), nn.ReLU(inplace=True), nn.Linear(cfg.hidden, 1 + n)
+            nn.Linear(cfg.widths[2] * side * side + 3 + n, cfg.hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(cfg.hidden, 1 + n),
         )
 
     def forward(self, crops: torch.Tensor, box_features: torch.Tensor) -> torch.Tensor:
@@ -183,32 +175,11 @@ def save_verifier(
     path_stem: str | os.PathLike[str], net: DetectionVerifierNet, meta: dict[str, Any]
 ) -> tuple[Path, Path]:
     """Write ``<stem>.safetensors`` and ``<stem>.json`` (config + ``meta``), each atomically."""
-    from safetensors.torch import save
-
-    stem = _stem(path_stem)
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    info = {**meta, "format": FORMAT, "format_version": FORMAT_VERSION, "config": asdict(net.config)}
-    tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    weights, sidecar = stem.with_suffix(".safetensors"), stem.with_suffix(".json")
-    _atomic_write_bytes(weights, save(tensors, metadata={"format": FORMAT}))
-    _atomic_write_bytes(sidecar, (json.dumps(info, indent=2, sort_keys=True) + "\n").encode())
-    return weights, sidecar
+    return save_crop_net(path_stem, net, net.config, meta, FORMAT, FORMAT_VERSION)
 
 
 def load_verifier(path: str | os.PathLike[str]) -> tuple[DetectionVerifierNet, dict[str, Any]]:
     """A verifier saved by ``save_verifier`` (eval mode) and its metadata; no pickle is read."""
-    from safetensors.torch import load_file
-
-    stem = _stem(path)
-    sidecar, weights = stem.with_suffix(".json"), stem.with_suffix(".safetensors")
-    meta = read_sidecar(sidecar, "detection verifier file")
-    if not weights.is_file():
-        raise FileNotFoundError(f"detection verifier file {weights} not found")
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{sidecar}: format is {meta.get('format')!r}, expected {FORMAT!r} (a detection verifier)")
-    net = build_verifier(VerifierConfig.from_dict(dict(meta.get("config", {}))))
-    try:
-        net.load_state_dict(load_file(str(weights)), strict=True)
-    except RuntimeError as exc:
-        raise ValueError(f"{weights}: does not match the verifier described in {sidecar}: {exc}") from exc
-    return net.eval(), meta
+    net, meta = load_crop_net(path, FORMAT, "detection verifier", lambda d: build_verifier(VerifierConfig.from_dict(d)))
+    assert isinstance(net, DetectionVerifierNet)
+    return net, meta

@@ -9,12 +9,9 @@ the network state is written atomically every epoch and ``resume`` continues a r
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 import os
-from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,11 +22,11 @@ from torchvision.ops import box_iou
 from activescrew.detection.refiner import crop_rgbd
 from activescrew.detection.refiner_train import (
     RGBDImage,
-    cached_samples,
-    read_rgbd_dataset,
+    prepare_crop_run,
     read_rgbd_pair,
+    resume_training_state,
+    save_training_state,
     warmup_cosine_lr,
-    write_history,
 )
 from activescrew.detection.verifier import DetectionVerifierNet, box_features, build_verifier, save_verifier
 from activescrew.detection.verifier_config import VerifierTrainConfig
@@ -141,37 +138,8 @@ def train_verifier(
     """
     from tqdm import tqdm
 
-    from activescrew.detection.engine.trainer import load_state, optimizer_from_flat, optimizer_to_flat, save_state
-
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    run = Path(resume) if resume is not None else Path(cfg.out)
-    run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(cfg.to_json() + "\n")
-
-    @functools.cache
-    def samples_detector() -> Any:  # loaded only when a sample cache is missing
-        if detector is not None:
-            return detector
-        from activescrew.detection.detector import Detector
-        from activescrew.models import DEFAULT_WEIGHTS
-
-        return Detector.from_checkpoint(cfg.weights or DEFAULT_WEIGHTS, conf_threshold=cfg.detect_conf)
-
-    train_images = [im for folder in cfg.data for im in read_rgbd_dataset(folder, 0.0)]
-    if cfg.val_data:
-        val_images = [im for folder in cfg.val_data for im in read_rgbd_dataset(folder, 0.0)]
-    else:
-        order = np.random.default_rng(cfg.seed).permutation(len(train_images))
-        n_val = max(1, round(cfg.val_fraction * len(train_images))) if cfg.val_fraction > 0 else 0
-        val_images = [train_images[i] for i in order[:n_val]]
-        train_images = [train_images[i] for i in order[n_val:]]
-    train = cached_samples(
-        run / "samples_train.safetensors",
-        lambda: build_verifier_samples(samples_detector(), train_images, cfg, progress),
-    )
-    val = cached_samples(
-        run / "samples_val.safetensors", lambda: build_verifier_samples(samples_detector(), val_images, cfg, progress)
+    run, train, val = prepare_crop_run(  # every truth box counts, however little of the screw shows
+        cfg, resume, detector, 0.0, lambda det, images: build_verifier_samples(det, images, cfg, progress)
     )
     if len(train["labels"]) == 0:
         raise ValueError(f"no training samples: the detector found no box in {', '.join(cfg.data)}")
@@ -184,11 +152,7 @@ def train_verifier(
     start, it, best = 0, 0, -math.inf
     history: list[dict[str, Any]] = []
     if resume is not None and (run / "state").is_dir():
-        tensors, scalars = load_state(run)
-        net.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-        optimizer_from_flat(opt, tensors, scalars["optimizer"])
-        start, it, best = int(scalars["epoch"]) + 1, int(scalars["iteration"]), float(scalars["best"])
-        history = list(scalars.get("history", []))
+        start, it, best, history = resume_training_state(run, net, opt)
     counts = torch.bincount(train["labels"], minlength=1 + len(cfg.verifier.class_names)).tolist()
     meta = {
         "detector": cfg.weights or "shipped model",
@@ -230,14 +194,7 @@ def train_verifier(
         if score > best:
             best = score
             save_verifier(run / "best", net, {**meta, "epoch": epoch + 1, "metrics": metrics})
-        write_history(run / "history.csv", history)
-        opt_tensors, opt_scalars = optimizer_to_flat(opt)
-        save_state(
-            run,
-            epoch,
-            {**{f"model.{k}": v for k, v in net.state_dict().items()}, **opt_tensors},
-            {"epoch": epoch, "iteration": it, "best": best, "optimizer": opt_scalars, "history": history},
-        )
+        save_training_state(run, epoch, net, opt, it, best, history)
         if progress:
             print(
                 f"epoch {epoch + 1}/{cfg.epochs}: loss {metrics['loss']:.4f}, val loss "
@@ -249,7 +206,3 @@ def train_verifier(
             break
     return metrics
 
-
-def with_epochs(cfg: VerifierTrainConfig, epochs: int | None) -> VerifierTrainConfig:
-    """The run's config with a new epoch count (a longer resume)."""
-    return cfg if epochs is None else replace(cfg, epochs=epochs)
