@@ -41,7 +41,8 @@ class ConfirmConfig:
     duplicate_radius_m: float = 0.010
     # candidates from the detector's own classes and scores, also where a detection verifier checked the
     # boxes: it drops most weak sightings before a second look could show them (development packs
-    # 11000-11019 with the shipped verifier: 44 views and 1 354 screws mapped, against 3 and 1 345)
+    # 11000-11019 with the first, scratch-trained verifier: 44 views and 1 354 screws mapped, against 3
+    # and 1 345)
     unverified_candidates: bool = True
 
     def __post_init__(self) -> None:
