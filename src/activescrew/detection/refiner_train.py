@@ -254,11 +254,7 @@ def train_refiner(
         metrics = {"epoch": epoch + 1, "loss": total / len(targets), **evaluate_refiner(net, val)}
         history.append(metrics)
         score = float(metrics.get("iou75_after", 0.0))
-        save_refiner(run / "last", net, {**meta, "epoch": epoch + 1, "metrics": metrics})
-        if score > best:
-            best = score
-            save_refiner(run / "best", net, {**meta, "epoch": epoch + 1, "metrics": metrics})
-        save_training_state(run, epoch, net, opt, it, best, history)
+        best = save_epoch(run, epoch, net, opt, it, best, score, history, save_refiner, meta)
         if progress:
             print(
                 f"epoch {epoch + 1}/{cfg.epochs}: loss {metrics['loss']:.4f}, val IoU>=0.75 "
@@ -320,13 +316,19 @@ def resume_training_state(
     return int(scalars["epoch"]) + 1, int(scalars["iteration"]), float(scalars["best"]), history
 
 
-def save_training_state(
-    run: Path, epoch: int, net: nn.Module, opt: torch.optim.Optimizer, it: int, best: float,
-    history: list[dict[str, Any]],
-) -> None:
-    """The resumable state after ``epoch`` (weights, optimizer, counters) and ``history.csv``, atomically."""
+def save_epoch(
+    run: Path, epoch: int, net: Any, opt: torch.optim.Optimizer, it: int, best: float, score: float,
+    history: list[dict[str, Any]], save_net: Any, meta: dict[str, Any],
+) -> float:
+    """After ``epoch``: ``last`` (and ``best`` when ``score`` beats ``best``) by ``save_net(stem, net,
+    meta)``, ``history.csv`` and the resumable state, each atomically; returns the best score."""
     from activescrew.detection.engine.trainer import optimizer_to_flat, save_state
 
+    info = {**meta, "epoch": epoch + 1, "metrics": history[-1]}
+    save_net(run / "last", net, info)
+    if score > best:
+        best = score
+        save_net(run / "best", net, info)
     write_history(run / "history.csv", history)
     opt_tensors, opt_scalars = optimizer_to_flat(opt)
     save_state(
@@ -335,6 +337,7 @@ def save_training_state(
         {**{f"model.{k}": v for k, v in net.state_dict().items()}, **opt_tensors},
         {"epoch": epoch, "iteration": it, "best": best, "optimizer": opt_scalars, "history": history},
     )
+    return best
 
 
 def write_history(path: Path, rows: list[dict[str, Any]]) -> None:

@@ -25,7 +25,7 @@ from activescrew.detection.refiner_train import (
     prepare_crop_run,
     read_rgbd_pair,
     resume_training_state,
-    save_training_state,
+    save_epoch,
     warmup_cosine_lr,
 )
 from activescrew.detection.verifier import DetectionVerifierNet, box_features, build_verifier, save_verifier
@@ -190,11 +190,7 @@ def train_verifier(
         metrics = {"epoch": epoch + 1, "loss": total / n, **evaluate_verifier(net, val)}
         history.append(metrics)
         score = -float(metrics.get("val_loss", math.inf))  # cross-entropy: ranking and calibration both count
-        save_verifier(run / "last", net, {**meta, "epoch": epoch + 1, "metrics": metrics})
-        if score > best:
-            best = score
-            save_verifier(run / "best", net, {**meta, "epoch": epoch + 1, "metrics": metrics})
-        save_training_state(run, epoch, net, opt, it, best, history)
+        best = save_epoch(run, epoch, net, opt, it, best, score, history, save_verifier, meta)
         if progress:
             print(
                 f"epoch {epoch + 1}/{cfg.epochs}: loss {metrics['loss']:.4f}, val loss "
