@@ -83,6 +83,20 @@ def run_pack(
     }
 
 
+def package_versions() -> dict[str, str]:
+    """Versions of the packages a map depends on in detail (renders, filters, the network's arithmetic)."""
+    from contextlib import suppress
+    from importlib.metadata import PackageNotFoundError, version
+
+    import cv2
+
+    out = {"cv2 (imported)": str(cv2.__version__)}
+    for name in ("torch", "torchvision", "numpy", "mujoco", "opencv-contrib-python-headless", "opencv-python"):
+        with suppress(PackageNotFoundError):
+            out[name] = version(name)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     from activescrew.mapping.scan import MapConfig
 
@@ -163,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
         f"cut boxes placed {'by their centre' if args.no_occluded_box_fit else 'by their uncut edges'}, "
         f"heads under their first plane {'left there' if args.no_plane_behind else 'placed on the plane behind'}, "
         f"confirmation views <= {args.confirm_views}, detection verifier: {verifier_label}, "
-        f"{torch.get_num_threads()} torch threads\n"
+        f"{torch.get_num_threads()} torch threads; "
+        + ", ".join(f"{k} {v}" for k, v in package_versions().items()) + "\n"
     )
     print(
         "| pack | screws (truth / in sight / map) | recall | recall in sight | precision "
@@ -229,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json_out:
         Path(args.json_out).write_text(
             json.dumps({"detector": label, "box_refiner": refiner_label, "torch_threads": torch.get_num_threads(),
+                        "packages": package_versions(),
                         "occluded_box_fit": not args.no_occluded_box_fit,
                         "plane_behind": not args.no_plane_behind, "confirm_views": args.confirm_views,
                         "verifier": verifier_label,

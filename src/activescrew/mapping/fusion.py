@@ -157,6 +157,10 @@ class Observation:
         return float(transform_points(invert(self.T_base_camera), self.position_base_m)[2])
 
 
+# Observation's cached properties, which replace() does not carry over
+_OBSERVATION_CACHE = tuple(n for n, v in vars(Observation).items() if isinstance(v, cached_property))
+
+
 @dataclass(frozen=True)
 class ViewRecord:
     """What one capture could have seen: for negative evidence (a screw in view but not detected)."""
@@ -487,7 +491,12 @@ def verified_observations(observations: list[Observation], min_score: float) -> 
         if o.verified is None:
             out.append(o)
         elif o.verified[1] >= min_score:
-            out.append(replace(o, class_name=o.verified[0], score=float(o.verified[1])))
+            checked = replace(o, class_name=o.verified[0], score=float(o.verified[1]))
+            # the pose, axis and position are the same: keep what the original has cached of them
+            for name in _OBSERVATION_CACHE:
+                if name in o.__dict__:
+                    checked.__dict__[name] = o.__dict__[name]
+            out.append(checked)
     return out
 
 

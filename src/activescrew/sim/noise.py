@@ -94,7 +94,7 @@ def apply_colour_model(rgb: NDArray[np.uint8], cfg: ColourConfig, rng: np.random
         img = cv2.GaussianBlur(img, (0, 0), sigma)
     levels = np.arange(256, dtype=np.float32)
     std_lut = cfg.read_noise + cfg.shot_noise * np.sqrt(levels)
-    noise = _normal(img.shape, rng, bank) * std_lut[img]
+    noise = _normal(img.shape, rng, bank) * std_lut[np.asarray(img, dtype=np.uint8)]
     noise += img
     np.clip(noise, 0, 255, out=noise)
     return np.rint(noise).astype(np.uint8)
