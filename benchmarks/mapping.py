@@ -170,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
 
+    packages = package_versions()
     print(
         f"Whole-pack map, {label}, packs {args.first_seed}..{args.first_seed + args.packs - 1}, "
         f"look-past views <= {args.look_past_views}, aligned-view boxes: {refiner_label}, planned over "
@@ -178,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
         f"heads under their first plane {'left there' if args.no_plane_behind else 'placed on the plane behind'}, "
         f"confirmation views <= {args.confirm_views}, detection verifier: {verifier_label}, "
         f"{torch.get_num_threads()} torch threads; "
-        + ", ".join(f"{k} {v}" for k, v in package_versions().items()) + "\n"
+        + ", ".join(f"{k} {v}" for k, v in packages.items()) + "\n"
     )
     print(
         "| pack | screws (truth / in sight / map) | recall | recall in sight | precision "
@@ -244,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json_out:
         Path(args.json_out).write_text(
             json.dumps({"detector": label, "box_refiner": refiner_label, "torch_threads": torch.get_num_threads(),
-                        "packages": package_versions(),
+                        "packages": packages,
                         "occluded_box_fit": not args.no_occluded_box_fit,
                         "plane_behind": not args.no_plane_behind, "confirm_views": args.confirm_views,
                         "verifier": verifier_label,
