@@ -21,6 +21,7 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e ".[$(EXTRAS)]"
+	$(PY) scripts/check_opencv.py --repair
 	@rm -f $(VENV)/.installed-*
 	@touch $(STAMP)
 

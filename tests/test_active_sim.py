@@ -1,6 +1,7 @@
 """The loop in the MuJoCo cell, with the detector double that reads the simulator's truth."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -128,12 +129,17 @@ def _experiment(tmp_path, *extra):
     return json.loads(out.read_text())
 
 
-def test_experiment_with_truth_boxes_scores_both_rows_near_perfect(tmp_path):
+def test_experiment_with_truth_boxes_scores_both_rows_near_perfect(tmp_path, capsys):
     doc = _experiment(tmp_path, "--truth-detector")
     assert [s["seed"] for s in doc["scenes"]] == [10000, 10001]
     for name in ("static", "active"):
         assert doc[name]["mAP50"] > 0.95  # true boxes of every >= 30 % visible screw, the rest ignored
         assert doc[name]["at_loop_conf"]["mAP50"] == doc[name]["mAP50"]
+    # the summary line rounds the medians the JSON keeps in full
+    summary = capsys.readouterr().out.strip().splitlines()[-2]
+    angle = f"{doc['median_final_angle_error_deg']:.3f}"
+    assert re.fullmatch(rf"median iterations \d+\.\d, median final angle error {angle} deg, "
+                        r"median target position error \d+\.\d{3} mm", summary), summary
 
 
 def test_experiment_sets_and_records_the_thread_count(tmp_path):

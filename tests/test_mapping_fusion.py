@@ -214,6 +214,37 @@ def test_a_bar_a_few_millimetres_above_the_head_is_no_evidence_against_it():
     assert fuse([ghost], FusionConfig(miss_occlusion_m=0.010), views=bar) == []  # the tolerance until this version
 
 
+def test_misses_do_not_remove_a_screw_seen_twice_and_once_clearly_near_its_axis():
+    """A network misses well-visible heads in some top views; two views, one near the axis with a sure
+    whole box, outweigh that."""
+    p = np.array([0.5, 0.0, 0.1])
+    surface = views_measuring(p, 0.0)  # five views from above that show the surface where the head would be
+    off = FusionConfig(miss_exempt_min_views=0)
+
+    def kept(*sightings, config=None):
+        return len(fuse(list(sightings), config, views=surface))
+
+    clear, side = obs(p, 0, tilt=10, score=0.95), obs(p, 6, tilt=40, score=0.9)
+    assert kept(clear, side, config=off) == 0  # five misses against two views
+    assert kept(clear, side) == 1
+    screw = fuse([clear, side], views=surface)[0]
+    assert screw.misses == 5 and screw.confidence > 0.9  # the misses are kept, not counted
+    assert kept(clear) == 0  # one view is not enough
+    assert kept(replace(clear, score=0.8), side) == 0  # not sure enough
+    assert kept(replace(clear, truncated=True), side) == 0  # a box cut by the border
+    assert kept(obs(p, 0, tilt=30, score=0.95), side) == 0  # not near the axis
+    assert kept(clear, side, config=FusionConfig(miss_exempt_max_angle_deg=5.0)) == 0
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("miss_exempt_min_views", -1), ("miss_exempt_max_angle_deg", 0.0), ("miss_exempt_min_score", 1.0)],
+)
+def test_miss_exemption_options_are_checked(field, value):
+    with pytest.raises(ValueError, match=field):
+        FusionConfig(**{field: value})
+
+
 def test_a_neighbours_detection_does_not_excuse_a_miss():
     p = np.array([0.5, 0.0, 0.1])
     views = [ViewRecord(v, camera_over(p, 4 * v), K, np.full((480, 640), 0.3, np.float32)) for v in (1, 2, 3, 4, 5)]

@@ -78,6 +78,12 @@ class FusionConfig:
     # closest two screws of a pack (21 mm), so a neighbour's detection excuses no miss (chosen on packs
     # 11000-11039: 3 of 14 wrong entries went at 8-20 mm against 25, none of 2 587 matched screws), m
     miss_radius_m: float = 0.015
+    # Misses do not lower the confidence of a screw seen in at least miss_exempt_min_views views, one of
+    # them within miss_exempt_max_angle_deg of its axis with a whole box scoring at least miss_exempt_min_score:
+    # a network misses well-visible heads in some top views, and those misses removed such screws (0 views = off)
+    miss_exempt_min_views: int = 2
+    miss_exempt_max_angle_deg: float = 25.0  # ...deg
+    miss_exempt_min_score: float = 0.85  # ...-
     # final-map screws of one class closer than this are one screw that association split in two (two
     # boxes of one view, or groups seeded with different classes); the one with the more certain position
     # stays (then the more confident); 0 = off.
@@ -122,7 +128,13 @@ class FusionConfig:
                 "FusionConfig: need 0 < max_view_angle_deg <= steep_only_max_view_angle_deg <= 90 (deg), got "
                 f"{self.max_view_angle_deg} and {self.steep_only_max_view_angle_deg}"
             )
-        for name in ("min_confidence", "scan_min_confidence", "weak_mean_score", "verified_min_score"):
+        if self.miss_exempt_min_views < 0 or not 0.0 < self.miss_exempt_max_angle_deg <= 90.0:
+            raise ValueError(
+                "FusionConfig: miss_exempt_min_views must be >= 0 and miss_exempt_max_angle_deg in (0, 90] deg, got "
+                f"{self.miss_exempt_min_views} and {self.miss_exempt_max_angle_deg}"
+            )
+        for name in ("min_confidence", "scan_min_confidence", "weak_mean_score", "verified_min_score",
+                     "miss_exempt_min_score"):  # fmt: skip
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"FusionConfig.{name} must be in [0, 1), got {getattr(self, name)}")
 
@@ -184,7 +196,7 @@ class FusedScrew:
     sigma_m: float  # 1-sigma of the fused position, m
     best_view_angle_deg: float  # smallest view angle among its observations, deg
     aligned: bool  # seen at least once within aligned_angle_deg, its box not truncated
-    misses: int = 0  # views that should have seen it but did not detect it
+    misses: int = 0  # views that should have seen it but did not detect it (counted or not, FusionConfig.miss_exempt_*)
     observations: list[Observation] = field(default_factory=list)
 
     @property
@@ -540,8 +552,9 @@ def _fuse_up_to(
         )
         seen = {o.view_id for o in support}
         misses = _misses(position, axis, seen, geometry, cfg, detected_near) if views else 0
+        counted = 0 if misses and _seen_clearly(support, len(seen), cfg) else misses
         # one pseudo-hit: a single miss (hidden behind a thin part) does not halve the confidence
-        confidence = share * noisy_or * (len(seen) + 1) / (len(seen) + 1 + misses)
+        confidence = share * noisy_or * (len(seen) + 1) / (len(seen) + 1 + counted)
         if confidence < cfg.min_confidence:
             continue
         if len(seen) < cfg.min_views_all_unreliable and all(o.truncated for o in support):
@@ -564,6 +577,16 @@ def _fuse_up_to(
             )
         )
     return drop_close_duplicates(out, cfg.final_duplicate_radius_m)
+
+
+def _seen_clearly(support: list[Observation], views: int, cfg: FusionConfig) -> bool:
+    """Enough views, and one near-aligned whole box scoring high: misses do not count against it."""
+    if cfg.miss_exempt_min_views <= 0 or views < cfg.miss_exempt_min_views:
+        return False
+    return any(
+        not o.truncated and o.view_angle_deg <= cfg.miss_exempt_max_angle_deg and o.score >= cfg.miss_exempt_min_score
+        for o in support
+    )
 
 
 def drop_close_duplicates(screws: list[FusedScrew], radius_m: float) -> list[FusedScrew]:

@@ -1,0 +1,60 @@
+"""The set-up environment: one OpenCV build owns the cv2 package (scripts/check_opencv.py)."""
+
+from __future__ import annotations
+
+import importlib.util
+from importlib import metadata
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "check_opencv.py"
+
+
+def _load_checker() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("check_opencv", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _fake_distribution(root: Path, files: dict[str, bytes], checker: ModuleType) -> metadata.Distribution:
+    info = root / "fakecv-1.0.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: fakecv\nVersion: 1.0\n")
+    rows = []
+    for name, content in files.items():
+        path = root / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(content)
+        rows.append(f"{name},{checker.record_hash(path)},{len(content)}")
+    rows.append("fakecv-1.0.dist-info/RECORD,,")
+    (info / "RECORD").write_text("\n".join(rows) + "\n")
+    return metadata.PathDistribution(info)
+
+
+def test_foreign_files_reports_overwritten_and_missing_files(tmp_path: Path) -> None:
+    checker = _load_checker()
+    distribution = _fake_distribution(
+        tmp_path, {"cv2/__init__.py": b"ours\n", "cv2/cv2.so": b"\x7fELF ours", "other/x.py": b"x"}, checker
+    )
+    assert checker.foreign_files(distribution) == []
+    (tmp_path / "cv2" / "cv2.so").write_bytes(b"\x7fELF theirs")
+    (tmp_path / "cv2" / "__init__.py").unlink()
+    (tmp_path / "other" / "x.py").write_bytes(b"changed outside cv2")
+    assert sorted(checker.foreign_files(distribution)) == ["cv2/__init__.py", "cv2/cv2.so"]
+
+
+def test_installed_cv2_files_are_all_from_our_opencv_distribution() -> None:
+    checker = _load_checker()
+    try:
+        distribution = metadata.distribution(checker.OURS)
+    except metadata.PackageNotFoundError:
+        pytest.fail(f"{checker.OURS} is not installed; the project depends on it")
+    assert checker.foreign_files(distribution) == []
+    import cv2
+
+    assert distribution.version.startswith(cv2.__version__)
+    assert hasattr(cv2, "aruco")
