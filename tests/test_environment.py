@@ -53,7 +53,8 @@ def test_installed_cv2_files_are_all_from_our_opencv_distribution() -> None:
         distribution = metadata.distribution(checker.OURS)
     except metadata.PackageNotFoundError:
         pytest.fail(f"{checker.OURS} is not installed; the project depends on it")
-    assert checker.foreign_files(distribution) == []
+    foreign = checker.foreign_files(distribution)
+    assert foreign == [], f"cv2 files from another OpenCV wheel: {foreign[:3]}; run scripts/check_opencv.py --repair"
     import cv2
 
     assert distribution.version.startswith(cv2.__version__)

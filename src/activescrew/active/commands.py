@@ -304,6 +304,11 @@ def _torch_threads() -> int | None:
     return int(torch.get_num_threads()) if torch is not None else None
 
 
+def _fixed(value: float | None, digits: int) -> str:
+    """``value`` with ``digits`` decimals for the terminal, "n/a" for None."""
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
 def run_experiment(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -411,13 +416,10 @@ def run_experiment(args: argparse.Namespace) -> int:
                 f"| {title} | {v.replace('_', ' ')} | {100 * row['mAP50']:.2f} | {100 * row['mAP75']:.2f} "
                 f"| {100 * loop_row['mAP50']:.2f} / {100 * loop_row['mAP75']:.2f} |"
             )
-    def fmt(value: float | None, digits: int) -> str:
-        return "n/a" if value is None else f"{value:.{digits}f}"
-
     print(
-        f"median iterations {fmt(out['median_iterations'], 1)}, "
-        f"median final angle error {fmt(out['median_final_angle_error_deg'], 3)} deg, "
-        f"median target position error {fmt(out['median_target_position_error_mm'], 3)} mm"
+        f"median iterations {_fixed(out['median_iterations'], 1)}, "
+        f"median final angle error {_fixed(out['median_final_angle_error_deg'], 3)} deg, "
+        f"median target position error {_fixed(out['median_target_position_error_mm'], 3)} mm"
     )
     if args.json_out:
         Path(args.json_out).write_text(json.dumps(out, indent=1))
