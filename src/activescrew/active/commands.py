@@ -182,12 +182,12 @@ def summarise(
         **({"post-detection boxes": boxes_label} if boxes_label is not None else {}),
         "iterations": len(result.iterations),
         "angle error per iteration (loop estimate, deg)": ", ".join(f"{it.angle_error_deg:.2f}" for it in its),
-        "perception per iteration (median ms, without the network)": f"{np.median(perception):.1f}"
-        if perception
-        else "n/a",
-        "network forward per iteration (median ms)": f"{np.median([it.timings_ms.get('detect', 0) for it in its]):.1f}"
-        if its
-        else "n/a",
+        "perception per iteration (median ms, without the network)": _fixed(
+            float(np.median(perception)) if perception else None, 1
+        ),
+        "network forward per iteration (median ms)": _fixed(
+            float(np.median([it.timings_ms.get("detect", 0) for it in its])) if its else None, 1
+        ),
         "simulated arm motion (s)": f"{sum(it.move_s for it in result.iterations):.2f}",
         "screws localised": len(result.screws),
     }
