@@ -214,6 +214,23 @@ def test_a_bar_a_few_millimetres_above_the_head_is_no_evidence_against_it():
     assert fuse([ghost], FusionConfig(miss_occlusion_m=0.010), views=bar) == []  # the tolerance until this version
 
 
+def test_the_occlusion_tolerance_shrinks_with_an_uncertain_position():
+    """A part 3 mm in front of a precise position is the surface it lies on (a miss); in front of a position
+    seen only from 45 deg (sigma 1.8 mm, tolerance 5 - 2 x 1.8 mm) it is a part above the head."""
+    p = np.array([0.5, 0.0, 0.1])
+    near = views_measuring(p, 0.003)
+    precise, uncertain = obs(p, 0, tilt=10), obs(p, 0, tilt=45)
+    assert fuse([precise], views=near) == []
+    kept = fuse([uncertain], views=near)
+    assert len(kept) == 1 and kept[0].misses == 0 and 0.0015 < kept[0].sigma_m < 0.002
+    assert fuse([uncertain], FusionConfig(miss_occlusion_sigma_gain=0.0), views=near) == []  # before this version
+    assert fuse([uncertain], FusionConfig(miss_occlusion_min_m=0.004), views=near) == []  # the floor holds
+    with pytest.raises(ValueError, match="miss_occlusion_min_m"):
+        FusionConfig(miss_occlusion_min_m=0.006)
+    with pytest.raises(ValueError, match="miss_occlusion_sigma_gain"):
+        FusionConfig(miss_occlusion_sigma_gain=-1.0)
+
+
 def test_misses_do_not_remove_a_screw_seen_twice_and_once_clearly_near_its_axis():
     """A network misses well-visible heads in some top views; two views, one near the axis with a sure
     whole box, outweigh that."""

@@ -74,6 +74,11 @@ class FusionConfig:
     # ...and measured depth no nearer than this in front of it: a busbar 8-11 mm above a module cover
     # hides the cover screws under it (at 10 mm a bar 8-10 mm up did not count; chosen on packs 11000-11039), m
     miss_occlusion_m: float = 0.005
+    # ...less this many times the screw's fused position sigma, but at least miss_occlusion_min_m: an
+    # uncertain position may sit mm above the head, so a part right above the head reads nearer to it
+    # than it is (3 heads under parts 4-6 mm up, fused 2-4 mm high; 0 = off; chosen on packs 11000-11019), -
+    miss_occlusion_sigma_gain: float = 2.0
+    miss_occlusion_min_m: float = 0.001  # ...m
     # ...and the view has no detection at all this close to it: above the association radius, below the
     # closest two screws of a pack (21 mm), so a neighbour's detection excuses no miss (chosen on packs
     # 11000-11039: 3 of 14 wrong entries went at 8-20 mm against 25, none of 2 587 matched screws), m
@@ -127,6 +132,11 @@ class FusionConfig:
             raise ValueError(
                 "FusionConfig: need 0 < max_view_angle_deg <= steep_only_max_view_angle_deg <= 90 (deg), got "
                 f"{self.max_view_angle_deg} and {self.steep_only_max_view_angle_deg}"
+            )
+        if self.miss_occlusion_sigma_gain < 0 or not 0.0 <= self.miss_occlusion_min_m <= self.miss_occlusion_m:
+            raise ValueError(
+                "FusionConfig: miss_occlusion_sigma_gain must be >= 0 and miss_occlusion_min_m in "
+                f"[0, miss_occlusion_m] m, got {self.miss_occlusion_sigma_gain} and {self.miss_occlusion_min_m}"
             )
         if self.miss_exempt_min_views < 0 or not 0.0 < self.miss_exempt_max_angle_deg <= 90.0:
             raise ValueError(
@@ -392,9 +402,12 @@ def _misses(
     geometry: _ViewGeometry,
     cfg: FusionConfig,
     detected_near: dict[int, FloatArray],
+    sigma_m: float = 0.0,
 ) -> int:
-    """Views that should have detected a screw at ``position`` (base frame, m) and did not."""
+    """Views that should have detected a screw at ``position`` (base frame, m; fused sigma ``sigma_m``, m)
+    and did not."""
     count = 0
+    occlusion_m = max(cfg.miss_occlusion_min_m, cfg.miss_occlusion_m - cfg.miss_occlusion_sigma_gain * sigma_m)
     for i in geometry.maybe_in_view(position, cfg.miss_margin):
         view = geometry.views[i]
         if view.view_id in seen_views:
@@ -420,7 +433,7 @@ def _misses(
         r, c = int(round(v)) // s, int(round(u)) // s
         patch = np.asarray(view.depth_m[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2], dtype=float)
         valid = patch[patch > 0]
-        if valid.size and float(np.median(valid)) < p[2] - cfg.miss_occlusion_m:
+        if valid.size and float(np.median(valid)) < p[2] - occlusion_m:
             continue  # something is in front of it
         count += 1
     return count
@@ -551,7 +564,8 @@ def _fuse_up_to(
             np.prod([1.0 - min(max(o.score, 0.0), 1.0) for o in support if o.class_name == cls])
         )
         seen = {o.view_id for o in support}
-        misses = _misses(position, axis, seen, geometry, cfg, detected_near) if views else 0
+        sigma_m = float(1.0 / math.sqrt(w.sum()))
+        misses = _misses(position, axis, seen, geometry, cfg, detected_near, sigma_m) if views else 0
         counted = 0 if misses and _seen_clearly(support, len(seen), cfg) else misses
         # one pseudo-hit: a single miss (hidden behind a thin part) does not halve the confidence
         confidence = share * noisy_or * (len(seen) + 1) / (len(seen) + 1 + counted)
@@ -559,7 +573,6 @@ def _fuse_up_to(
             continue
         if len(seen) < cfg.min_views_all_unreliable and all(o.truncated for o in support):
             continue
-        sigma_m = float(1.0 / math.sqrt(w.sum()))
         if _weak(support, sigma_m, cfg):
             continue
         out.append(
