@@ -117,6 +117,8 @@ def test_batched_equals_per_image() -> None:
         assert torch.allclose(single.matched_iou[0], batched.matched_iou[i])
 
 
+# the reference's assignment disables CUDA autocast with torch.cuda.amp.autocast, which torch deprecates
+@pytest.mark.filterwarnings("ignore:`torch.cuda.amp.autocast:FutureWarning")
 def test_matches_reference_yolox_assignment() -> None:
     head_mod = pytest.importorskip("yolox.models.yolo_head")
     torch.manual_seed(1)
