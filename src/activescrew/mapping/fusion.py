@@ -402,7 +402,7 @@ def _misses(
     geometry: _ViewGeometry,
     cfg: FusionConfig,
     detected_near: dict[int, FloatArray],
-    sigma_m: float = 0.0,
+    sigma_m: float,
 ) -> int:
     """Views that should have detected a screw at ``position`` (base frame, m; fused sigma ``sigma_m``, m)
     and did not."""
