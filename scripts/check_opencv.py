@@ -27,10 +27,10 @@ OPENCV_DISTRIBUTIONS = (
 )
 
 
-def record_hash(path: Path) -> str:
-    """sha256 of a file as a wheel's RECORD writes it (urlsafe base64, no padding)."""
-    digest = hashlib.sha256(path.read_bytes()).digest()
-    return "sha256=" + base64.urlsafe_b64encode(digest).rstrip(b"=").decode()
+def record_hash(path: Path, mode: str = "sha256") -> str:
+    """A file's hash as a wheel's RECORD writes it: ``mode=`` and the urlsafe base64 digest, no padding."""
+    digest = hashlib.new(mode, path.read_bytes()).digest()
+    return f"{mode}=" + base64.urlsafe_b64encode(digest).rstrip(b"=").decode()
 
 
 def foreign_files(distribution: metadata.Distribution) -> list[str]:
@@ -41,7 +41,7 @@ def foreign_files(distribution: metadata.Distribution) -> list[str]:
             continue
         path = Path(str(distribution.locate_file(file)))
         expected = f"{file.hash.mode}={file.hash.value}"
-        if not path.is_file() or record_hash(path) != expected:
+        if not path.is_file() or record_hash(path, file.hash.mode) != expected:
             mismatched.append(str(file))
     return mismatched
 
