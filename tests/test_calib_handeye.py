@@ -154,3 +154,31 @@ def test_mujoco_cell_within_1mm_and_0p2deg(tmp_path) -> None:
     data = json.loads(report.read_text())
     assert data["n_views"] >= 6
     assert data["translation_error_mm"] < 1.0 and data["rotation_error_deg"] < 0.2
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("T_flange_camera", [[1, 0, 0], [0, 1]], "T_flange_camera"),  # ragged rows
+        ("T_flange_camera", "identity", "T_flange_camera"),
+        ("errors", {"rms_px": "small"}, r"errors.*rms_px"),
+        ("errors", [1, 2], "errors"),
+        ("extra", [1], "extra"),
+    ],
+)
+def test_hand_eye_file_errors_name_the_field(tmp_path, field: str, value: object, match: str) -> None:
+    data: dict[str, object] = {"T_flange_camera": np.eye(4).tolist(), field: value}
+    path = tmp_path / "he.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=rf"he\.json.*{match}"):
+        load_hand_eye(path)
+
+
+def test_hand_eye_translation_in_millimetres_is_refused(tmp_path) -> None:
+    T = make_transform(translation=[0.0, -75.0, 35.0])  # mm written where m belong
+    path = save_hand_eye(tmp_path / "he_mm.json", HandEyeCalibration.from_matrix(T))
+    with pytest.raises(ValueError, match=r"he_mm\.json.*T_flange_camera.*translation.*m"):
+        load_hand_eye(path)
+    T_ok = make_transform(translation=[0.0, -0.075, 0.035])
+    ok = save_hand_eye(tmp_path / "he_m.json", HandEyeCalibration.from_matrix(T_ok))
+    np.testing.assert_allclose(load_hand_eye(ok).matrix[:3, 3], [0, -0.075, 0.035])

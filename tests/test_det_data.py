@@ -246,3 +246,153 @@ def test_train_dataset_augmentation_keeps_boxes_valid(tmp_path: Path) -> None:
     np.testing.assert_allclose(boxes.reshape(-1, 4), expected, atol=1e-4)
     ev_img, ev_boxes, _, info = EvalDataset(ds.train + ds.val, 96)[0]
     assert ev_img.shape == (3, 96, 96) and info["scale"] == pytest.approx(1.5)
+
+
+def test_image_size_follows_exif_orientation_like_read_rgb(tmp_path: Path) -> None:
+    from PIL import Image
+
+    from activescrew.detection.data.dataset import read_rgb
+
+    make_yolo(tmp_path, {"train": {"b.jpg": ""}}, ROBOFLOW_YAML)
+    exif = Image.Exif()
+    exif[0x0112] = 6  # stored 100 x 50 landscape, shown rotated 90 degrees: 50 x 100 portrait
+    Image.fromarray(np.zeros((50, 100, 3), np.uint8)).save(tmp_path / "train" / "images" / "a.jpg", exif=exif)
+    (tmp_path / "train" / "labels" / "a.txt").write_text("0 0.5 0.5 0.5 0.5\n")
+    a = next(s for s in (lambda d: d.train + d.val)(load_dataset(tmp_path)) if s.image_path.name == "a.jpg")
+    h, w = read_rgb(a.image_path).shape[:2]
+    assert (w, h) == (50, 100)
+    assert (a.width, a.height) == (w, h)  # the boxes live in the frame the network is shown
+    np.testing.assert_allclose(a.boxes, [[12.5, 25, 37.5, 75]])
+
+
+def test_voc_size_that_disagrees_with_the_image_is_warned_about(tmp_path: Path) -> None:
+    make_voc(tmp_path, {"a.png": [("hex_screw", 6, 11, 25, 20, 0)], "b.png": []})
+    xml = tmp_path / "Annotations" / "a.xml"
+    swapped = "<width>48</width><height>64</height>"  # e.g. labelled on the image as stored, before EXIF rotation
+    xml.write_text(xml.read_text().replace("<width>64</width><height>48</height>", swapped))
+    with pytest.warns(AnnotationWarning, match=r"a\.png.*48x64 but the image is 64x48"):
+        load_dataset(tmp_path)
+
+
+@pytest.mark.parametrize("old, new", [
+    ("<width>64</width>", "<width>inf</width>"),
+    ("<height>48</height>", "<height>nan</height>"),
+    ("<xmin>6</xmin>", "<xmin>nan</xmin>"),
+])
+def test_voc_non_finite_numbers_name_the_file(tmp_path: Path, old: str, new: str) -> None:
+    make_voc(tmp_path, {"a.png": [("hex_screw", 6, 11, 25, 20, 0)], "b.png": []})
+    xml = tmp_path / "Annotations" / "a.xml"
+    xml.write_text(xml.read_text().replace(old, new))
+    with pytest.raises(AnnotationError, match=r"a\.xml: <\w+> is not a finite number"):
+        load_dataset(tmp_path)
+
+
+def test_yolo_names_map_order_and_bad_yaml_fields(tmp_path: Path) -> None:
+    path = tmp_path / "data.yaml"
+    path.write_text("names: {'1': nut, '0': screw}\n")
+    assert read_data_yaml(path) == ["screw", "nut"]
+    eleven = ", ".join(f"'{i}': c{i}" for i in range(11))  # as strings '10' sorts before '2'
+    path.write_text("names: {" + eleven + "}\n")
+    assert read_data_yaml(path) == [f"c{i}" for i in range(11)]
+    path.write_text("names: {0: screw, 2: nut}\n")  # index 1 missing: label 1 would silently become 'nut'
+    with pytest.raises(AnnotationError, match=r"data\.yaml: 'names' indices must be 0\.\.1"):
+        read_data_yaml(path)
+    path.write_text("names: [a, b]\nnc: two\n")
+    with pytest.raises(AnnotationError, match=r"data\.yaml: nc = 'two'"):
+        read_data_yaml(path)
+    path.write_bytes(b"\xff\xfe\x00names")
+    with pytest.raises(AnnotationError, match=r"data\.yaml: cannot read as text"):
+        read_data_yaml(path)
+
+
+def test_yolo_unreadable_or_non_finite_label_files(tmp_path: Path) -> None:
+    make_yolo(tmp_path, {"train": {"a.jpg": "0 0.5 0.5 0.2 0.2\n", "b.jpg": "", "c.jpg": ""}}, ROBOFLOW_YAML)
+    (tmp_path / "train" / "labels" / "a.txt").write_bytes(b"\xff\xfe\x00\x01")
+    with pytest.raises(AnnotationError, match=r"a\.txt: cannot read as text"):
+        load_dataset(tmp_path)
+    with pytest.warns(AnnotationWarning, match=r"skipped: .*a\.txt"):
+        ds = load_dataset(tmp_path, skip_bad=True)
+    assert sorted(s.image_path.name for s in ds.train + ds.val) == ["b.jpg", "c.jpg"]
+    (tmp_path / "train" / "labels" / "a.txt").write_text("0 nan 0.5 0.2 0.2\n")
+    with pytest.raises(AnnotationError, match=r"a\.txt:1: not finite"):
+        load_dataset(tmp_path)
+
+
+def _coco_edit(root: Path, edit) -> None:  # type: ignore[no-untyped-def]
+    make_coco(root)
+    data = json.loads((root / "annotations.json").read_text())
+    edit(data)
+    (root / "annotations.json").write_text(json.dumps(data))
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d["annotations"][0].pop("bbox"), r"annotation 1 \(image 0\.png\) has no 'bbox'"),
+    (lambda d: d["annotations"][0].update(bbox=[1, 2, 3]), r"annotation 1 .*'bbox' of 4"),
+    (lambda d: d["annotations"][0].update(bbox=[1, 2, None, 4]), r"annotation 1 .*'bbox' of 4"),
+    (lambda d: d["annotations"][0].pop("image_id"), r"annotation 1 has no 'image_id'"),
+    (lambda d: d["annotations"][0].pop("category_id"), r"annotation 1 .*has no 'category_id'"),
+    (lambda d: d["annotations"].append(5), r"annotation 3 is not an object"),
+    (lambda d: d["annotations"][0].update(image_id=99), r"annotation 1 refers to image_id 99"),
+    (lambda d: d["images"][0].pop("file_name"), r"image 1 has no 'file_name'"),
+    (lambda d: d["images"][0].pop("id"), r"image 0 has no 'id'"),
+    (lambda d: d["images"][0].update(id="a"), r"image 0 has a non-integer 'id'"),
+    (lambda d: d["images"][1].update(id=1), r"duplicate image ids \[1\]"),
+    (lambda d: d["categories"][0].pop("id"), r"category .* has no 'id'"),
+    (lambda d: d["categories"][0].pop("name"), r"category 1 has no 'name'"),
+    (lambda d: d["categories"][1].update(id=1), r"duplicate category ids"),
+    (lambda d: d.update(categories=[], annotations=[]), r"'categories' is empty"),
+])
+@pytest.mark.filterwarnings("ignore::activescrew.detection.data.common.AnnotationWarning")
+def test_coco_malformed_fields_name_the_file_and_field(tmp_path: Path, edit, message: str) -> None:  # type: ignore[no-untyped-def]
+    _coco_edit(tmp_path, edit)
+    with pytest.raises(AnnotationError, match=r"annotations\.json: " + message):
+        load_dataset(tmp_path)
+
+
+@pytest.mark.filterwarnings("ignore:.*clipped:activescrew.detection.data.common.AnnotationWarning")
+def test_coco_skip_bad_drops_annotations_of_unknown_images_and_bad_files(tmp_path: Path) -> None:
+    _coco_edit(tmp_path, lambda d: d["annotations"][0].update(image_id=99))
+    with pytest.warns(AnnotationWarning, match="refers to image_id 99"):
+        ds = load_dataset(tmp_path, skip_bad=True, val_fraction=0.34)
+    assert len(ds.train + ds.val) == 3
+    (tmp_path / "annotations.json").write_text("[]")
+    with pytest.raises(AnnotationError, match=r"annotations\.json: expected a JSON object"):
+        load_dataset(tmp_path)
+    (tmp_path / "annotations.json").write_bytes(b"\xff\xfe{")
+    with pytest.raises(AnnotationError, match=r"annotations\.json: cannot read COCO JSON"):
+        load_dataset(tmp_path)
+
+
+def test_ignore_regions_keep_their_class_through_to_the_evaluation(tmp_path: Path) -> None:
+    from activescrew.detection.evaluate import coco_map
+
+    # a difficult hex_nut (VOC) is an ignore region for hex_nut detections only, as COCO's iscrowd
+    make_voc(tmp_path, {"a.png": [("hex_nut", 6, 11, 25, 20, 0), ("hex_nut", 31, 21, 50, 40, 1)], "b.png": []})
+    ds = load_dataset(tmp_path, val_fraction=0.5)
+    a = next(s for s in ds.train + ds.val if s.image_path.name == "a.png")
+    coco = samples_to_coco([a], ds.class_names)
+    crowd = [x for x in coco["annotations"] if x["iscrowd"]]
+    assert [x["category_id"] for x in crowd] == [2]  # hex_nut, not hex_screw
+    preds = [{"image_id": 1, "category_id": 2, "bbox": [5.0, 10.0, 20.0, 10.0], "score": 0.9},
+             {"image_id": 1, "category_id": 2, "bbox": [30.0, 20.0, 20.0, 20.0], "score": 0.8}]
+    m = coco_map(coco, preds)
+    assert m["precision"] == 1.0 and m["recall"] == 1.0  # the detection of the difficult nut is not a false positive
+
+    make_coco(tmp_path / "coco")  # its crowd annotation is category 1 = hex_screw; make it a hex_nut one
+    data = json.loads((tmp_path / "coco" / "annotations.json").read_text())
+    data["annotations"][1]["category_id"] = 2
+    (tmp_path / "coco" / "annotations.json").write_text(json.dumps(data))
+    with pytest.warns(AnnotationWarning):
+        ds = load_dataset(tmp_path / "coco", val_fraction=0.34)
+    first = next(s for s in ds.train + ds.val if s.image_path.name == "0.png")
+    crowd = [x for x in samples_to_coco([first], ds.class_names)["annotations"] if x["iscrowd"]]
+    assert [x["category_id"] for x in crowd] == [2]
+
+
+def test_yolo_folder_with_only_a_valid_or_test_split_can_be_read(tmp_path: Path) -> None:
+    # e.g. a held-out folder to evaluate on: its images are split like a flat folder's, not lost
+    for split in ("valid", "test"):
+        root = tmp_path / split
+        make_yolo(root, {split: {f"{i}.jpg": "0 0.5 0.5 0.2 0.2\n" for i in range(4)}}, ROBOFLOW_YAML)
+        ds = load_dataset(root, val_fraction=0.25)
+        assert len(ds.train) == 3 and len(ds.val) == 1

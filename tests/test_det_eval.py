@@ -132,3 +132,27 @@ def test_cli_train_eval_detect(tmp_path) -> None:
     assert (out / "0.png").is_file()
     dets = _json.loads((out / "detections.json").read_text())
     assert dets[0]["image"].endswith("0.png") and len(dets[0]["scores"]) > 0
+
+
+def test_cli_bad_inputs_give_one_line_errors_naming_the_file(tmp_path, capsys) -> None:
+    from activescrew.cli import main
+    from activescrew.models import DEFAULT_WEIGHTS
+
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "coco").mkdir()
+    (tmp_path / "coco" / "annotations.json").write_text('{"images": [{"id": 1}], "annotations": [], '
+                                                         '"categories": [{"id": 1, "name": "hex_screw"}]}')
+    cases = [
+        (["eval", "--data", str(tmp_path / "missing"), "--weights", str(DEFAULT_WEIGHTS)], "missing not found"),
+        (["eval", "--data", str(tmp_path / "empty"), "--weights", str(DEFAULT_WEIGHTS)], "cannot tell the dataset"),
+        (["eval", "--data", str(tmp_path / "coco"), "--weights", str(DEFAULT_WEIGHTS)], "annotations.json: image 1"),
+        (["eval", "--data", str(tmp_path / "empty"), "--weights", str(tmp_path / "nope")], "nope.json not found"),
+        (["detect", "--weights", str(DEFAULT_WEIGHTS), str(tmp_path / "no.png"), "--out", str(tmp_path / "o")],
+         "no.png: image file not found"),
+        (["export", "--weights", str(tmp_path / "nope"), "--onnx", str(tmp_path / "x.onnx")], "nope.json not found"),
+        (["train", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "run")], "cannot tell the dataset"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert f"activescrew {argv[0]}: error:" in err and message in err and "Traceback" not in err, (argv, err)

@@ -260,6 +260,24 @@ def test_checkpoint_errors(tmp_path: Path) -> None:
         load_checkpoint(tmp_path / "y")
 
 
+def test_corrupt_checkpoint_files_name_the_file(tmp_path: Path) -> None:
+    from activescrew.detection.checkpoint import read_state_dict
+
+    save_checkpoint(tmp_path / "z", _trained_looking(), {})
+    (tmp_path / "z.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match=r"z\.safetensors: not a readable safetensors file"):
+        load_checkpoint(tmp_path / "z")
+    with pytest.raises(ValueError, match=r"z\.safetensors: not a readable safetensors file"):
+        read_state_dict(tmp_path / "z.safetensors")
+    save_checkpoint(tmp_path / "w", _trained_looking(), {})
+    (tmp_path / "w.json").write_text(json.dumps({"model": "yolox-nano", "num_classes": "two"}))
+    with pytest.raises(ValueError, match=r"w\.json: "):
+        load_checkpoint(tmp_path / "w")
+    (tmp_path / "w.json").write_text(json.dumps({"model": "yolox-huge", "num_classes": 2}))
+    with pytest.raises(ValueError, match=r"w\.json: unknown model 'yolox-huge'"):
+        load_checkpoint(tmp_path / "w")
+
+
 # --- ONNX ----------------------------------------------------------------------------------------
 
 
@@ -299,3 +317,13 @@ def test_loop_commands_detect_with_flip_tta_and_the_map_without_unless_told() ->
             detector, label = load_detector(args.weights, args.conf, args.flip_tta)
             assert detector.flip_tta is expected, command + extra
             assert ("flip test-time augmentation" in label) is expected
+
+
+def test_read_onnx_meta_names_a_file_that_is_not_onnx(tmp_path: Path) -> None:
+    from activescrew.detection.export import read_onnx_meta
+
+    (tmp_path / "bad.onnx").write_bytes(b"junk\n")
+    with pytest.raises(ValueError, match=r"bad\.onnx: not a readable ONNX model"):
+        read_onnx_meta(tmp_path / "bad.onnx")
+    with pytest.raises(ValueError, match=r"bad\.onnx: not a readable ONNX model"):
+        Detector.from_checkpoint(tmp_path / "bad.onnx")

@@ -236,3 +236,20 @@ def test_example_config_loads() -> None:
     path = Path(__file__).resolve().parents[1] / "configs" / "safety.example.toml"
     lim = SafetyLimits.from_file(path)
     assert lim == SafetyLimits(keep_out=lim.keep_out)  # the example documents the defaults
+
+
+@pytest.mark.parametrize(
+    ("line", "field"),
+    [
+        ("max_step_translation_m = 50", "max_step_translation_m"),  # 50 mm written as 50: no step cap left
+        ("max_speed_m_s = 100", "max_speed_m_s"),  # 100 mm/s
+        ("max_acceleration_m_s2 = 300", "max_acceleration_m_s2"),  # 300 mm/s^2
+        ("max_joint_speed_rad_s = 30", "max_joint_speed_rad_s"),  # 30 deg/s
+        ("workspace_min_m = [-900, -900, 50]\nworkspace_max_m = [900, 900, 1100]", "workspace_min_m"),  # mm
+    ],
+)
+def test_limits_in_the_wrong_unit_are_refused(tmp_path, line: str, field: str) -> None:
+    path = tmp_path / "cell.toml"
+    path.write_text(line + "\n")
+    with pytest.raises(ValueError, match=rf"cell\.toml.*{field}"):
+        SafetyLimits.from_file(path)

@@ -346,3 +346,76 @@ def test_every_movel_is_inside_the_limits(frac: tuple[float, float, float], rotv
 
 def pose_error_mm(A: np.ndarray, B: np.ndarray) -> float:
     return float(np.linalg.norm(A[:3, 3] - B[:3, 3]) * 1000 + np.degrees(rotation_angle(A, B)))
+
+
+@pytest.mark.parametrize("fault", ["protective", "setTcp refused", "tcp offset differs"])
+def test_a_failed_connect_releases_the_rtde_interfaces(fault: str) -> None:
+    # connect raises, so `with arm:` never reaches __exit__: connect itself must close what it opened
+    robot = FakeRobot()
+    if fault == "protective":
+        robot.protective, robot.safety_mode = True, 3
+    elif fault == "setTcp refused":
+        robot.setTcp = lambda pose: False  # type: ignore[method-assign]
+    else:
+        robot.getTCPOffset = lambda: [0.0, 0.0, 0.1, 0.0, 0.0, 0.0]  # type: ignore[method-assign]
+    arm = URArm(URConfig(host="192.0.2.10"), interfaces=lambda host, freq: (robot, robot))
+    with pytest.raises(ArmError):
+        arm.connect()
+    names = [c[0] for c in robot.calls]
+    assert names.count("disconnect") == 2  # control and receive
+    assert "stopScript" in names
+    with pytest.raises(ArmError, match="halted"):  # still latched: no second try on the same adapter
+        arm.connect()
+
+
+def test_default_interfaces_close_receive_when_control_fails(monkeypatch) -> None:
+    import sys
+    import types
+
+    opened: list[Any] = []
+
+    class Receive:
+        def __init__(self, host: str, frequency: float) -> None:
+            self.closed = False
+            opened.append(self)
+
+        def disconnect(self) -> None:
+            self.closed = True
+
+    def control(host: str, frequency: float) -> Any:
+        raise RuntimeError("ur_rtde: could not connect to the control script")
+
+    monkeypatch.setitem(sys.modules, "rtde_receive", types.SimpleNamespace(RTDEReceiveInterface=Receive))
+    monkeypatch.setitem(sys.modules, "rtde_control", types.SimpleNamespace(RTDEControlInterface=control))
+    with pytest.raises(ArmError, match="192.0.2.7"):
+        URArm(URConfig(host="192.0.2.7")).connect()
+    assert len(opened) == 1 and opened[0].closed
+
+
+@pytest.mark.parametrize(
+    "fault", [ArmError("cannot connect to the UR controller at 192.0.2.7: timed out"),
+              UnsafeMotion("target outside the workspace")]
+)
+def test_a_device_fault_ends_the_command_with_its_message_not_a_traceback(monkeypatch, capsys, fault) -> None:
+    import activescrew.hardware.commands as commands
+    from activescrew.cli import main
+
+    def fail(args: Any) -> int:
+        raise fault
+
+    monkeypatch.setattr(commands, "run_devices", fail)
+    assert main(["devices"]) == 3
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {type(fault).__name__}: ") and str(fault) in err
+
+
+def test_other_errors_keep_their_traceback(monkeypatch) -> None:
+    import activescrew.hardware.commands as commands
+    from activescrew.cli import main
+
+    def fail(args: Any) -> int:
+        raise KeyError("a bug")
+
+    monkeypatch.setattr(commands, "run_devices", fail)
+    with pytest.raises(KeyError, match="a bug"):
+        main(["devices"])

@@ -1,6 +1,7 @@
 """Unscrewing order: a valid permutation, never longer than nearest neighbour, approach changes cost."""
 
 import numpy as np
+import pytest
 
 from activescrew.mapping.order import cost_matrix, nearest_neighbour, path_cost, plan_order, two_opt
 
@@ -35,3 +36,13 @@ def test_approach_changes_are_grouped_when_they_cost():
     assert changes == 1
     free = plan_order(p, axes, start_position_m=p[0], turn_cost_m_per_rad=0.0)
     assert sum((free[k] < 6) != (free[k + 1] < 6) for k in range(len(free) - 1)) > 1
+
+
+@pytest.mark.timeout(20)
+def test_order_is_a_permutation_also_with_a_screw_at_infinity():
+    # from screw 2 every unvisited screw costs inf: the greedy step must still pick an unvisited one
+    p = np.array([[0.0, 0.0, 0.0], [np.inf, 0.0, 0.0], [0.1, 0.0, 0.0], [0.2, 0.0, 0.0]])
+    axes = np.tile([0.0, 0.0, 1.0], (4, 1))
+    with np.errstate(invalid="ignore"):
+        order = plan_order(p, axes, start_position_m=p[0])
+    assert sorted(order) == [0, 1, 2, 3] and order[0] == 0

@@ -231,3 +231,118 @@ def test_cli_starts_the_node_with_a_params_file_and_a_real_detector(tmp_path):
     detections = json.loads(doc["detections"])
     assert detections["frame_id"] == "cam" and detections["screws"] == []
     assert doc["cli_returncode"] == 0, doc["cli_output"]
+
+
+# Run inside the loopback-only namespace by test_frame_ids_and_parameters_are_checked (argv[1] = OUT_DIR):
+# the node in this process, frames handed to it directly (no publisher), parameters set as
+# `ros2 param set` and `--ros-args -p` would.
+_CHECKS_SCRIPT = r'''
+import contextlib, io, json, sys, time
+from pathlib import Path
+sys.path.insert(0, ".")
+from tests.ros_netns_runner import _isolate
+
+out = Path(sys.argv[1])
+if not _isolate(out):
+    sys.exit(3)
+import numpy as np
+from activescrew.geometry.camera import Intrinsics
+from activescrew.ros.convert import depth_to_image, intrinsics_to_camera_info, rgb_to_image
+from activescrew.ros.node import make_node, ros_environment_defaults, spin
+from activescrew.ros.pairing import FramePair
+
+class NoBoxes:
+    boxes_xyxy = np.zeros((0, 4)); scores = np.zeros(0); labels = np.zeros(0, int); class_names = []
+    def detect(self, rgb):
+        return self
+
+def attempt(fn):
+    try:
+        return {"value": fn()}
+    except BaseException as exc:
+        return {"error": f"{type(exc).__name__}: {exc}"}
+
+def start(*ros_args):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc = attempt(lambda: spin(NoBoxes(), ["--ros-args", *ros_args]))
+    import rclpy
+    if rclpy.ok():  # left initialised by a start that failed
+        rclpy.shutdown()
+    return {**rc, "stderr": err.getvalue()}
+
+ros_environment_defaults()
+doc = {"spin_negative_slop": start("-p", "slop_s:=-1.0"), "spin_integer_age": start("-p", "max_pair_age_s:=0")}
+
+import rclpy
+from rclpy.parameter import Parameter
+from std_msgs.msg import Header
+
+rclpy.init()
+doc["override_negative_slop"] = attempt(lambda: make_node(NoBoxes(), {"slop_s": -1.0}).get_name())
+node = make_node(NoBoxes())
+k = Intrinsics.d435(320, 240)
+rgb = np.full((240, 320, 3), 90, np.uint8)
+depth = np.full((240, 320), 0.4, np.float32)
+def process(colour_frame, depth_frame, info_frame):
+    stamp = node.get_clock().now().to_msg()
+    node._latest.camera_info = intrinsics_to_camera_info(k, Header(stamp=stamp, frame_id=info_frame))
+    pair = FramePair(stamp.sec + 1e-9 * stamp.nanosec, rgb_to_image(rgb, Header(stamp=stamp, frame_id=colour_frame)),
+                     depth_to_image(depth, Header(stamp=stamp, frame_id=depth_frame)))
+    return list(node.process(pair))
+c, d = "camera_color_optical_frame", "camera_depth_optical_frame"
+doc["process"] = {"same": attempt(lambda: process(c, c, c)), "depth_frame": attempt(lambda: process(c, d, c)),
+                  "info_frame": attempt(lambda: process(c, c, d)), "no_frame_ids": attempt(lambda: process("", "", ""))}
+def set_param(name, value):
+    r = node.set_parameters([Parameter(name, value=value)])[0]
+    return {"successful": bool(r.successful), "reason": str(r.reason), "now": node.get_parameter(name).value}
+doc["set"] = {f"{n}={v}": attempt(lambda n=n, v=v: set_param(n, v)) for n, v in
+              [("slop_s", -0.5), ("depth_scale_m", 0.0), ("min_background_points", 0),
+               ("ransac_threshold_m", -0.001), ("margin_px", -1), ("slop_s", 0.04)]}
+node.destroy_node()
+rclpy.shutdown()
+(out / "result.json").write_text(json.dumps(doc, indent=1))
+'''
+
+
+def test_frame_ids_and_parameters_are_checked(tmp_path):
+    pytest.importorskip(
+        "rclpy", exc_type=ImportError, reason="rclpy is not importable: install the ros extra (pip install -e '.[ros]')"
+    )
+    problem = netns_problem()
+    if problem:
+        pytest.skip(problem)
+    proc = subprocess.run(
+        ["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$0" "$@"', sys.executable, "-c", _CHECKS_SCRIPT,
+         str(tmp_path)],
+        capture_output=True, text=True, timeout=120, cwd=REPO,
+    )
+    assert proc.returncode == 0, f"script failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    doc = json.loads((tmp_path / "result.json").read_text())
+    # a bad value, or an integer for a float parameter, in --params / -p: a clear error and exit status 2
+    assert doc["spin_negative_slop"].get("value") == 2, doc["spin_negative_slop"]
+    assert "slop_s" in doc["spin_negative_slop"]["stderr"] and "-1.0" in doc["spin_negative_slop"]["stderr"]
+    assert doc["spin_integer_age"].get("value") == 2, doc["spin_integer_age"]
+    assert "max_pair_age_s" in doc["spin_integer_age"]["stderr"]
+    assert "slop_s" in doc["override_negative_slop"].get("error", ""), doc["override_negative_slop"]
+    # ros2 param set with a value the node cannot use is refused, naming it, and the old value stays
+    for key, result in doc["set"].items():
+        name, value = key.split("=")
+        if key == "slop_s=0.04":
+            assert result["value"]["successful"] and result["value"]["now"] == 0.04, result
+            continue
+        assert result["value"]["successful"] is False, (key, result)
+        assert name in result["value"]["reason"] and value in result["value"]["reason"], result
+        assert result["value"]["now"] == dict(PARAMETER_DEFAULTS)[name], result
+    # unaligned depth (its own optical frame) or another stream's camera_info: refused with the reason
+    p = doc["process"]
+    assert p["same"]["value"][0] is True and p["no_frame_ids"]["value"][0] is True, p
+    assert p["depth_frame"]["value"] == [False, (
+        "frame mismatch: colour is in 'camera_color_optical_frame', depth in 'camera_depth_optical_frame'; "
+        "subscribe to depth aligned to colour")], p
+    assert p["info_frame"]["value"][0] is False and "camera_info is for 'camera_depth_optical_frame'" in \
+        p["info_frame"]["value"][1], p
+
+
+PARAMETER_DEFAULTS = {"slop_s": 0.025, "depth_scale_m": 0.001, "min_background_points": 60,
+                      "ransac_threshold_m": 0.001, "margin_px": 10}

@@ -99,3 +99,20 @@ def test_screw_json_has_the_cli_keys():
         "position_camera_m": [0.01, -0.02, 0.3],
         "axis_camera": [0.0, 0.0, -1.0],
     }
+
+
+@pytest.mark.parametrize(("name", "value", "text"), [
+    ("slop_s", -0.01, "slop_s = -0.01: must be >= 0"),
+    ("max_pair_age_s", float("nan"), "max_pair_age_s = nan"),
+    ("depth_scale_m", 0.0, "depth_scale_m = 0.0: must be > 0"),
+    ("margin_px", -1, "margin_px = -1"),
+    ("min_background_points", 2, "min_background_points = 2: must be >= 3"),
+    ("ransac_threshold_m", 0.0, "ransac_threshold_m = 0.0"),
+    ("marker_length_m", -0.03, "marker_length_m = -0.03"),
+])
+def test_unusable_node_parameters_are_named(name, value, text):
+    from activescrew.ros.node import PARAMETERS, parameter_problem
+
+    assert parameter_problem(name, PARAMETERS[name][0]) is None  # the defaults are fine
+    assert text in (parameter_problem(name, value) or "")
+    assert parameter_problem("max_pair_age_s", 0.0) is None and parameter_problem("margin_px", 0) is None

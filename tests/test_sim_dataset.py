@@ -160,3 +160,42 @@ def test_cli_refuses_a_reversed_oblique_range(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="oblique_deg"):
         main(["sim", "dataset", "--out", str(tmp_path / "ds"), "--images", "1", "--oblique-deg", "70", "60"])
     assert not (tmp_path / "ds").exists()  # refused before anything is written
+
+
+def test_an_existing_dataset_is_never_written_over(tmp_path: Path) -> None:
+    cfg = DatasetConfig(images=2, seed=1, width=320, height=240, shadows=False)
+    write_dataset(tmp_path / "ds", cfg)
+    before = {p: p.read_bytes() for p in (tmp_path / "ds").rglob("*") if p.is_file()}
+    # a smaller, different dataset into the same folder would leave the old VOC files beside the new COCO
+    with pytest.raises(FileExistsError, match="ds"):
+        write_dataset(tmp_path / "ds", DatasetConfig(images=1, seed=2, width=320, height=240, shadows=False))
+    with pytest.raises(SystemExit, match="already exists"):
+        main(["sim", "dataset", "--out", str(tmp_path / "ds"), "--images", "1", "--seed", "2",
+              "--img-size", "320x240", "--no-shadows"])
+    assert {p: p.read_bytes() for p in (tmp_path / "ds").rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]  # no staging folder left behind
+
+
+def test_an_interrupted_run_leaves_no_partial_dataset(tmp_path: Path) -> None:
+    def interrupt(_: int) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_dataset(tmp_path / "ds", DatasetConfig(images=2, width=320, height=240, shadows=False), interrupt)
+    # nothing a reader could take for a dataset (VOC XML without annotations.json), no staging folder
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("args, text", [(["--img-size", "100x100"], "image size 100x100"),
+                                        (["--crowd-below", "1.5"], "visible_fraction_threshold")])
+def test_cli_refuses_bad_size_and_crowd_threshold_before_writing(tmp_path: Path, args: list[str], text: str) -> None:
+    with pytest.raises(SystemExit, match=text):
+        main(["sim", "dataset", "--out", str(tmp_path / "ds"), "--images", "1", *args])
+    assert not (tmp_path / "ds").exists()
+
+
+@pytest.mark.parametrize("args, text", [(["--tiles", "0"], "--tiles"), (["--tile-width", "0"], "--tile-width")])
+def test_preview_refuses_bad_tiles(tmp_path: Path, args: list[str], text: str) -> None:
+    with pytest.raises(SystemExit, match=text):
+        main(["sim", "preview", "--out", str(tmp_path / "m.png"), *args])
+    assert not (tmp_path / "m.png").exists()

@@ -60,7 +60,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 2
-    return int(args._run(args) or 0)
+    try:
+        return int(args._run(args) or 0)
+    except Exception as exc:
+        if not _device_failure(exc):
+            raise
+        # the adapters have stopped the arm and closed the devices on the way out; say why, without a traceback
+        print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 3
+
+
+def _device_failure(exc: BaseException) -> bool:
+    """A camera or arm fault, or a motion the safety limits refused (modules already loaded only)."""
+    interfaces = sys.modules.get("activescrew.hardware.interfaces")
+    safety = sys.modules.get("activescrew.hardware.safety")
+    kinds = tuple(
+        kind
+        for kind in (getattr(interfaces, "DeviceError", None), getattr(safety, "UnsafeMotion", None))
+        if isinstance(kind, type)
+    )
+    return bool(kinds) and isinstance(exc, kinds)
 
 
 if __name__ == "__main__":

@@ -5,12 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from activescrew.atomic import write_text_atomically
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +104,77 @@ def configure_experiment(parser: argparse.ArgumentParser) -> None:
              "the loop itself runs at --conf",
     )
     _add_loop_options(parser)
+
+
+def json_text(payload: Any) -> str:
+    """``payload`` as JSON text; NaN and infinities, which JSON has no words for, become null."""
+
+    def finite(value: Any) -> Any:
+        if isinstance(value, float):
+            return value if math.isfinite(value) else None
+        if isinstance(value, dict):
+            return {k: finite(v) for k, v in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [finite(v) for v in value]
+        return value
+
+    return json.dumps(finite(payload), indent=1, allow_nan=False)
+
+
+def check_output_paths(**paths: str | None) -> None:
+    """SystemExit naming the option when an output cannot be written where it asks, before any work:
+    ``json_out`` (a file; its folder is made) and ``report`` / ``out`` (folders)."""
+    for key, value in paths.items():
+        if not value:
+            continue
+        option = {"json_out": "--json"}.get(key, f"--{key}")
+        path = Path(value)
+        is_folder = key != "json_out"
+        if path.exists() and path.is_dir() != is_folder:
+            kind = "a folder" if path.is_dir() else "a file"
+            raise SystemExit(f"{option} {value}: {kind} is in the way")
+        parent = path.parent
+        while not parent.exists():
+            parent = parent.parent
+        if not parent.is_dir():
+            raise SystemExit(f"{option} {value}: {parent} is a file, not a folder")
+
+
+def check_cell_options(args: argparse.Namespace) -> None:
+    """SystemExit for real-cell options given with --sim (the simulated cell would silently ignore them)."""
+    if not getattr(args, "sim", False):
+        return
+    for option in ("host", "camera", "hand_eye", "limits", "bag"):
+        if getattr(args, option, None):
+            raise SystemExit(
+                f"--{option.replace('_', '-')} applies to the real cell (--robot ur) only, not with --sim"
+            )
+
+
+def check_detector_options(args: argparse.Namespace) -> None:
+    """SystemExit naming a detector option out of range."""
+    for option in ("conf", "eval_conf"):
+        value = getattr(args, option, None)
+        if value is not None and not 0.0 <= value <= 1.0:
+            raise SystemExit(f"--{option.replace('_', '-')} must be a score within 0..1, got {value}")
+
+
+def check_loop_options(args: argparse.Namespace) -> None:
+    """SystemExit naming a loop option (or --seed) out of range, before the cell is built."""
+    check_detector_options(args)
+    for option, unit in (("standoff_m", "m"), ("angle_tol_deg", "deg")):
+        value = getattr(args, option)
+        if not (math.isfinite(value) and value > 0):
+            raise SystemExit(f"--{option.replace('_', '-')} must be a positive number of {unit}, got {value}")
+    if args.max_iterations < 1:
+        raise SystemExit(f"--max-iterations must be at least 1, got {args.max_iterations}")
+    check_seed(args)
+
+
+def check_seed(args: argparse.Namespace) -> None:
+    seed = getattr(args, "seed", None)
+    if seed is not None and seed < 0:
+        raise SystemExit(f"--seed must be >= 0, got {seed}")
 
 
 def _loop_config(args: argparse.Namespace) -> Any:
@@ -227,8 +301,7 @@ def print_table(table: dict[str, Any]) -> None:
 
 def _write_outputs(summary: dict[str, Any], result: Any, json_out: str | None, report: str | None, title: str) -> None:
     if json_out:
-        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_out).write_text(json.dumps(summary["json"], indent=1))
+        write_text_atomically(json_out, json_text(summary["json"]))
         print(f"JSON: {json_out}")
     if report:
         from activescrew.active.report import write_report
@@ -255,6 +328,9 @@ def _run_sim(args: argparse.Namespace, report: str | None, json_out: str | None,
 
 
 def run_run(args: argparse.Namespace) -> int:
+    check_cell_options(args)
+    check_loop_options(args)
+    check_output_paths(json_out=args.json_out, report=args.report)
     if args.sim:
         return _run_sim(args, args.report, args.json_out, f"Active screw detection, simulated pack {args.seed}")
     return _run_real(args)
@@ -267,19 +343,20 @@ def _run_real(args: argparse.Namespace) -> int:
         raise SystemExit("--truth-detector exists only in simulation")
     from activescrew.active.loop import ActiveScrewDetector
     from activescrew.hardware.realsense import RealSenseCamera, RealSenseConfig
-    from activescrew.hardware.safety import SafetyLimits
-    from activescrew.hardware.ur import URArm, URConfig
 
-    limits = SafetyLimits.from_file(args.limits) if args.limits else SafetyLimits()
+    limits = load_limits(args.limits)
     print(limits.describe())
     if not args.hand_eye:
         raise SystemExit("--hand-eye FILE is required on the real cell (run `activescrew calibrate hand-eye` first)")
+    if args.bag and not Path(args.bag).is_file():
+        raise SystemExit(f"--bag {args.bag}: no such file")
+    config = _loop_config(args)
     detector, label = load_detector(args.weights, args.conf, args.flip_tta)
     refiner, boxes_label = load_box_refiner(args)  # before connecting: a bad path fails with the arm untouched
-    arm = URArm(URConfig(host=args.host, hand_eye_file=Path(args.hand_eye), limits=limits))
+    arm = make_arm(args.host, args.hand_eye, limits)
     camera = RealSenseCamera(RealSenseConfig(bag_path=Path(args.bag) if args.bag else None))
     with arm, camera:
-        result = ActiveScrewDetector(detector, camera, arm, _loop_config(args), limits, box_refiner=refiner).run()
+        result = ActiveScrewDetector(detector, camera, arm, config, limits, box_refiner=refiner).run()
     summary = summarise(result, None, label, boxes_label)
     print(f"real cell: {result.message}")
     print_table(summary["table"])
@@ -287,9 +364,33 @@ def _run_real(args: argparse.Namespace) -> int:
     return 0 if result.post_detected else 1
 
 
+def load_limits(path: str | None) -> Any:
+    """The safety limits of --limits (the conservative defaults without it); SystemExit naming a bad file."""
+    from activescrew.hardware.safety import SafetyLimits
+
+    if not path:
+        return SafetyLimits()
+    try:
+        return SafetyLimits.from_file(path)
+    except ValueError as exc:
+        raise SystemExit(f"--limits: {exc}") from None
+
+
+def make_arm(host: str, hand_eye: str, limits: Any) -> Any:
+    """The UR adapter (not yet connected); SystemExit naming a bad --host or --hand-eye file."""
+    from activescrew.hardware.ur import URArm, URConfig
+
+    try:
+        return URArm(URConfig(host=host, hand_eye_file=Path(hand_eye), limits=limits))
+    except ValueError as exc:
+        raise SystemExit(f"--host/--hand-eye: {exc}") from None
+
+
 def run_demo(args: argparse.Namespace) -> int:
     from activescrew.models import DEFAULT_WEIGHTS
 
+    check_loop_options(args)
+    check_output_paths(out=args.out)
     if not args.truth_detector and not args.weights and not DEFAULT_WEIGHTS.exists():
         print(f"note: no shipped model at {DEFAULT_WEIGHTS}; the demo uses the simulator-truth detector double")
         args.truth_detector = True
@@ -317,6 +418,10 @@ def run_experiment(args: argparse.Namespace) -> int:
     from activescrew.detection.evaluate import coco_map
     from activescrew.sim import SimCell
 
+    if args.scenes < 1:
+        raise SystemExit(f"--scenes must be at least 1, got {args.scenes}")
+    check_loop_options(args)
+    check_output_paths(json_out=args.json_out)
     if args.threads is not None:
         if args.threads < 1:
             raise SystemExit(f"--threads must be at least 1, got {args.threads}")
@@ -422,6 +527,6 @@ def run_experiment(args: argparse.Namespace) -> int:
         f"median target position error {_fixed(out['median_target_position_error_mm'], 3)} mm"
     )
     if args.json_out:
-        Path(args.json_out).write_text(json.dumps(out, indent=1))
+        write_text_atomically(args.json_out, json_text(out))
         print(f"JSON: {args.json_out}")
     return 0

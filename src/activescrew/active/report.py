@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import html
 import json
+import os
+import shutil
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -147,9 +150,23 @@ def _convergence_plot(result: LoopResult, path: Path, truth: dict[str, Any] | No
 def write_report(
     result: LoopResult, out_dir: str | Path, summary: dict[str, Any], title: str = "Active screw detection"
 ) -> Path:
-    """Write ``report.html`` and its images into out_dir; returns the HTML path."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    """Write ``report.html`` and its images into out_dir; returns the HTML path.
+
+    Everything is drawn in a temporary folder first and then moved in, ``report.html`` last: a
+    report that fails halfway leaves an earlier one in out_dir as it was."""
+    final = Path(out_dir)
+    final.mkdir(parents=True, exist_ok=True)
+    out = Path(tempfile.mkdtemp(prefix=".report-", dir=final))
+    try:
+        _write_report(result, out, summary, title)
+        for file in sorted(out.iterdir(), key=lambda f: f.name == "report.html"):
+            os.replace(file, final / file.name)
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    return final / "report.html"
+
+
+def _write_report(result: LoopResult, out: Path, summary: dict[str, Any], title: str) -> None:
     truth = summary.get("truth")
     sections: list[str] = []
 
@@ -191,8 +208,9 @@ def write_report(
         sections.append("<h2>Convergence</h2>" + img(_convergence_plot(result, out / "convergence.png", truth), ""))
     if result.post_frame is not None and result.iterations:
         # the post-detection boxes as localised (refined with the depth when the loop did so)
-        final = replace(result.iterations[-1], detections=result.post_detections or result.iterations[-1].detections)
-        image = draw_detections(result.post_frame.rgb, final, post_detection_labels(result))
+        post = result.post_detections if result.post_detections is not None else result.iterations[-1].detections
+        last = replace(result.iterations[-1], detections=post)
+        image = draw_detections(result.post_frame.rgb, last, post_detection_labels(result))
         name = _save(out / "post_detection.png", image)
         sections.append("<h2>8. Post-detection with 3-D positions (base frame)</h2>" + img(name, "", 960))
     rows = "".join(
@@ -215,6 +233,4 @@ td,th{{border:1px solid #ccc;padding:3px 8px;font-size:13px}}</style></head><bod
 <h2>Localised screws</h2><table><tr>{header}</tr>{screw_rows}</table>
 <h2>Raw JSON</h2><pre style="font-size:11px">{html.escape(json.dumps(summary.get("json", {}), indent=1)[:20000])}</pre>
 </body></html>"""
-    path = out / "report.html"
-    path.write_text(page)
-    return path
+    (out / "report.html").write_text(page)

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from activescrew.atomic import write_bytes_atomically
 from activescrew.detection.models import MODEL_SPECS, YOLOX, build_model, canonical_name
 
 log = logging.getLogger(__name__)
@@ -42,19 +43,6 @@ class OfficialLoadReport:
 def _stem(path: str | os.PathLike[str]) -> Path:
     p = Path(path)
     return p.with_suffix("") if p.suffix in (".safetensors", ".json") else p
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _unwrap(model: nn.Module) -> YOLOX:
@@ -92,8 +80,8 @@ def save_checkpoint(
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in net.state_dict().items()}
     weights = stem.with_suffix(".safetensors")
     sidecar = stem.with_suffix(".json")
-    _atomic_write_bytes(weights, save(tensors, metadata={"format": FORMAT, "model": net.name}))
-    _atomic_write_bytes(sidecar, (text + "\n").encode())
+    write_bytes_atomically(weights, save(tensors, metadata={"format": FORMAT, "model": net.name}))
+    write_bytes_atomically(sidecar, (text + "\n").encode())
     return weights, sidecar
 
 
@@ -117,6 +105,8 @@ def read_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
     for key in ("model", "num_classes"):
         if key not in meta:
             raise ValueError(f"{sidecar}: missing field {key!r}")
+    if isinstance(meta["num_classes"], bool) or not isinstance(meta["num_classes"], int) or meta["num_classes"] < 1:
+        raise ValueError(f"{sidecar}: num_classes must be a positive whole number, got {meta['num_classes']!r}")
     meta.setdefault("class_names", [f"class_{i}" for i in range(int(meta["num_classes"]))])
     meta.setdefault("channel_order", "rgb")
     return dict(meta)
@@ -126,19 +116,31 @@ def load_checkpoint(
     path: str | os.PathLike[str], device: str | torch.device = "cpu"
 ) -> tuple[YOLOX, dict[str, Any]]:
     """Load one of our checkpoints; returns the model (eval mode) and its metadata dict."""
-    from safetensors.torch import load_file
-
     meta = read_meta(path)
     weights = _stem(path).with_suffix(".safetensors")
     if not weights.is_file():
         raise FileNotFoundError(f"checkpoint weights {weights} not found")
-    model = build_model(str(meta["model"]), int(meta["num_classes"]))
-    state = load_file(str(weights), device=str(device))
+    try:
+        model = build_model(str(meta["model"]), int(meta["num_classes"]))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{_stem(path).with_suffix('.json')}: {exc}") from exc
+    state = _load_safetensors(weights, device=str(device))
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
         raise ValueError(f"{weights}: does not match model {meta['model']!r}: {exc}") from exc
     return model.to(device).eval(), meta
+
+
+def _load_safetensors(path: Path, device: str = "cpu") -> dict[str, torch.Tensor]:
+    """The tensors of a safetensors file; ValueError naming the file when it is not one."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    try:
+        return load_file(str(path), device=device)
+    except (SafetensorError, OSError) as exc:
+        raise ValueError(f"{path}: not a readable safetensors file: {exc}") from exc
 
 
 def read_state_dict(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
@@ -147,10 +149,9 @@ def read_state_dict(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"checkpoint {p} not found")
+    state: Any
     if p.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        state: Any = load_file(str(p))
+        state = _load_safetensors(p)
     else:
         try:
             state = torch.load(p, map_location="cpu", weights_only=True)
@@ -244,8 +245,8 @@ def save_crop_net(
     info = {**meta, "format": fmt, "format_version": version, "config": asdict(config)}
     tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
     weights, sidecar = stem.with_suffix(".safetensors"), stem.with_suffix(".json")
-    _atomic_write_bytes(weights, save(tensors, metadata={"format": fmt}))
-    _atomic_write_bytes(sidecar, (json.dumps(info, indent=2, sort_keys=True) + "\n").encode())
+    write_bytes_atomically(weights, save(tensors, metadata={"format": fmt}))
+    write_bytes_atomically(sidecar, (json.dumps(info, indent=2, sort_keys=True) + "\n").encode())
     return weights, sidecar
 
 
@@ -254,8 +255,6 @@ def load_crop_net(
 ) -> tuple[nn.Module, dict[str, Any]]:
     """A network saved by ``save_crop_net`` in format ``fmt`` (eval mode) and its metadata; ``build``
     makes the empty network from the saved config dict; errors name the file and ``what`` it should be."""
-    from safetensors.torch import load_file
-
     stem = _stem(path)
     sidecar, weights = stem.with_suffix(".json"), stem.with_suffix(".safetensors")
     meta = read_sidecar(sidecar, f"{what} file")
@@ -265,7 +264,7 @@ def load_crop_net(
         raise ValueError(f"{sidecar}: format is {meta.get('format')!r}, expected {fmt!r} (a {what})")
     net = build(dict(meta.get("config", {})))
     try:
-        net.load_state_dict(load_file(str(weights)), strict=True)
+        net.load_state_dict(_load_safetensors(weights), strict=True)
     except RuntimeError as exc:
         raise ValueError(f"{weights}: does not match the {what} described in {sidecar}: {exc}") from exc
     return net.eval(), meta

@@ -6,9 +6,11 @@ Heavy imports (torch, the model) happen inside the ``run_*`` functions so that `
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -22,6 +24,25 @@ _TRAIN_FLAGS = {
     "warmup_epochs": "warmup_epochs", "multiscale_range": "multiscale_range", "eval_interval": "eval_interval",
     "threads": "threads", "channel_order": "channel_order", "val_fraction": "val_fraction",
 }
+
+
+def _clear_errors(command: str, *kinds: type[Exception]) -> Callable[[Callable[[argparse.Namespace], int]],
+                                                                    Callable[[argparse.Namespace], int]]:
+    """Turn bad input (a missing file, a bad annotation, and ``kinds``) into one line on stderr and exit
+    status 2 instead of a traceback; the messages name the file."""
+    def wrap(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+        @functools.wraps(run)
+        def checked(args: argparse.Namespace) -> int:
+            from activescrew.detection.data.common import AnnotationError
+
+            caught: tuple[type[Exception], ...] = (AnnotationError, FileNotFoundError, *kinds)
+            try:
+                return run(args)
+            except caught as exc:
+                print(f"activescrew {command}: error: {exc}", file=sys.stderr)
+                return 2
+        return checked
+    return wrap
 
 
 def configure_train(parser: argparse.ArgumentParser) -> None:
@@ -61,6 +82,7 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
     p("--no-progress", action="store_true", help="no progress bar")
 
 
+@_clear_errors("train")
 def run_train(args: argparse.Namespace) -> int:
     from activescrew.detection.engine.config import TrainConfig
     from activescrew.detection.engine.trainer import train
@@ -88,7 +110,11 @@ def run_train(args: argparse.Namespace) -> int:
             return 2
         if given.get("weights", "").endswith((".pth", ".pt")) and "channel_order" not in given:
             given["channel_order"] = "bgr"  # the official COCO weights were trained on BGR input
-        cfg = TrainConfig(**given)
+        try:
+            cfg = TrainConfig(**given)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     metrics = train(cfg, resume=args.resume, progress=not args.no_progress)
     if int(os.environ.get("RANK", "0")) != 0:
         return 0  # under torchrun only the first process reports
@@ -131,6 +157,7 @@ def _input_side(text: str) -> int:
     return side
 
 
+@_clear_errors("eval", ValueError)
 def run_eval(args: argparse.Namespace) -> int:
     from activescrew.detection.data.dataset import load_dataset, read_rgb, samples_to_coco
     from activescrew.detection.detector import Detector
@@ -166,6 +193,7 @@ def configure_detect(parser: argparse.ArgumentParser) -> None:
     p("--flip-tta", action="store_true", help="also detect in the mirrored image, one NMS over both")
 
 
+@_clear_errors("detect", ValueError)
 def run_detect(args: argparse.Namespace) -> int:
     import cv2
 
@@ -219,6 +247,7 @@ def configure_export(parser: argparse.ArgumentParser) -> None:
       help="warn when fewer of the float32 detections are found again in int8 (default 0.9)")
 
 
+@_clear_errors("export", ValueError)
 def run_export(args: argparse.Namespace) -> int:
     import tempfile
 

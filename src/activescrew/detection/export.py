@@ -103,11 +103,22 @@ def save_onnx_atomically(proto: Any, out_path: str | os.PathLike[str]) -> Path:
 
 
 def read_onnx_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The metadata ``export_onnx`` embedded (empty dict for other ONNX files)."""
+    """The metadata ``export_onnx`` embedded (empty dict for other ONNX files); ValueError naming the file
+    when it is not an ONNX model or its metadata is not a JSON object."""
     import onnx
+    from google.protobuf.message import DecodeError
 
-    proto = onnx.load(str(path), load_external_data=False)
+    try:
+        proto = onnx.load(str(path), load_external_data=False)
+    except (DecodeError, OSError) as exc:
+        raise ValueError(f"{path}: not a readable ONNX model: {exc}") from exc
     for entry in proto.metadata_props:
         if entry.key == ONNX_META_KEY:
-            return dict(json.loads(entry.value))
+            try:
+                meta = json.loads(entry.value)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{path}: invalid {ONNX_META_KEY!r} metadata: {exc}") from exc
+            if not isinstance(meta, dict):
+                raise ValueError(f"{path}: {ONNX_META_KEY!r} metadata is not a JSON object")
+            return meta
     return {}

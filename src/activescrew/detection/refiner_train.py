@@ -180,12 +180,12 @@ def warmup_cosine_lr(peak_lr: float, epochs: int, it: int, per_epoch: int) -> fl
 def cached_samples(path: Path, make: Any) -> dict[str, Tensor]:
     from safetensors.torch import load_file, save
 
-    from activescrew.detection.checkpoint import _atomic_write_bytes
+    from activescrew.atomic import write_bytes_atomically
 
     if path.is_file():
         return dict(load_file(str(path)))
     samples = make()
-    _atomic_write_bytes(path, save({k: v.contiguous() for k, v in samples.items()}))
+    write_bytes_atomically(path, save({k: v.contiguous() for k, v in samples.items()}))
     return dict(samples)
 
 

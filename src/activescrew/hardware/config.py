@@ -19,6 +19,8 @@ from activescrew.geometry.transforms import check_transform
 FloatArray = NDArray[np.float64]
 
 HAND_EYE_FORMAT = "activescrew.hand_eye/1"
+# a camera on a flange bracket sits well within this of the flange; more is a unit mistake (mm, cm), m
+MAX_CAMERA_OFFSET_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -85,13 +87,34 @@ def load_hand_eye(path: str | Path) -> HandEyeCalibration:
         raise ValueError(f"{p}: missing field 'T_flange_camera'")
     try:
         matrix = np.asarray(data["T_flange_camera"], dtype=float)
-        errors = {str(k): float(v) for k, v in dict(data.get("errors", {})).items()}
-        return HandEyeCalibration.from_matrix(
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{p}: T_flange_camera must be a 4x4 array of numbers: {exc}") from exc
+    raw_errors = data.get("errors", {})
+    if not isinstance(raw_errors, dict):
+        raise ValueError(f"{p}: errors must be an object of numbers, got {raw_errors!r}")
+    errors: dict[str, float] = {}
+    for key, value in raw_errors.items():
+        try:
+            errors[str(key)] = float(value)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{p}: errors.{key} must be a number, got {value!r}") from exc
+    extra = data.get("extra", {})
+    if not isinstance(extra, dict):
+        raise ValueError(f"{p}: extra must be an object, got {extra!r}")
+    try:
+        calibration = HandEyeCalibration.from_matrix(
             matrix,
             method=str(data.get("method", "unknown")),
             date=str(data.get("date", "")),
             errors=errors,
-            extra=dict(data.get("extra", {})),
+            extra=dict(extra),
         )
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{p}: bad field: {exc}") from exc
+    offset_m = float(np.linalg.norm(calibration.matrix[:3, 3]))
+    if offset_m > MAX_CAMERA_OFFSET_M:
+        raise ValueError(
+            f"{p}: T_flange_camera translation {calibration.matrix[:3, 3].tolist()} is {offset_m:.3g} m from the "
+            f"flange (more than {MAX_CAMERA_OFFSET_M} m): the file must hold metres, not mm or cm"
+        )
+    return calibration

@@ -31,6 +31,16 @@ Vec3 = tuple[float, float, float]
 _CAP_RTOL = 1e-9
 _MAX_PLAN_STEPS = 100_000
 
+# Largest values that make sense for an arm cell in SI units. A limit above one of these is a unit mistake
+# (mm, mm/s, deg/s written where m, m/s, rad/s belong) that would silently switch that cap off.
+_WORKSPACE_MAX_ABS_M = 5.0  # no arm's base frame reaches further (UR10e: 1.3 m)
+_UPPER_BOUNDS = {
+    "max_step_translation_m": (1.0, "m"),
+    "max_speed_m_s": (3.0, "m/s"),  # the most moveL accepts
+    "max_acceleration_m_s2": (150.0, "m/s^2"),  # the most moveL accepts
+    "max_joint_speed_rad_s": (math.pi, "rad/s"),  # UR e-Series joints: at most 180 deg/s
+}
+
 
 class UnsafeMotion(Exception):
     """A requested motion violates the safety envelope; ``reason`` says which limit and by how much."""
@@ -113,6 +123,12 @@ class SafetyLimits:
             raise ValueError(
                 f"SafetyLimits: workspace_min_m {lo} must be below workspace_max_m {hi} on every axis"
             )
+        for name, corner in (("workspace_min_m", lo), ("workspace_max_m", hi)):
+            if max(abs(v) for v in corner) > _WORKSPACE_MAX_ABS_M:
+                raise ValueError(
+                    f"SafetyLimits.{name} {corner} reaches beyond {_WORKSPACE_MAX_ABS_M} m from the base: "
+                    "the workspace is in metres (not mm)"
+                )
         object.__setattr__(self, "workspace_min_m", lo)
         object.__setattr__(self, "workspace_max_m", hi)
         for name in (
@@ -132,6 +148,12 @@ class SafetyLimits:
             ):
                 raise ValueError(f"SafetyLimits.{name} must be a positive finite number, got {value!r}")
             object.__setattr__(self, name, float(value))
+            if name in _UPPER_BOUNDS and value > _UPPER_BOUNDS[name][0]:
+                bound, unit = _UPPER_BOUNDS[name]
+                raise ValueError(
+                    f"SafetyLimits.{name} = {value!r} is above {bound:.4g} {unit}: check the unit "
+                    f"(the field is in {unit})"
+                )
         if self.max_step_rotation_rad > math.pi:
             raise ValueError(
                 f"SafetyLimits.max_step_rotation_rad must be <= pi, got {self.max_step_rotation_rad}"

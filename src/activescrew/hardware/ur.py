@@ -110,7 +110,12 @@ def _default_interfaces(host: str, frequency_hz: float) -> tuple[Any, Any]:
     except ImportError as exc:  # pragma: no cover - depends on the installation
         raise ArmError("ur_rtde is not installed: pip install 'activescrew[hardware]'") from exc
     receive = rtde_receive.RTDEReceiveInterface(host, frequency_hz)
-    control = rtde_control.RTDEControlInterface(host, frequency_hz)
+    try:
+        control = rtde_control.RTDEControlInterface(host, frequency_hz)
+    except BaseException:
+        with contextlib.suppress(RuntimeError):  # do not leave the receive connection open
+            receive.disconnect()
+        raise
     return control, receive
 
 
@@ -150,13 +155,18 @@ class URArm(Arm):
         except RuntimeError as exc:
             raise ArmError(f"cannot connect to the UR controller at {host}: {exc}") from exc
         self._control, self._receive = control, receive
-        self._check_state("connect")
-        tcp = [float(v) for v in pose_to_ur(self._T_flange_tcp)]
-        if not self._call("setTcp", tcp):
-            self._latch("the controller refused setTcp")
-        offset = np.asarray(self._call("getTCPOffset"), dtype=float)
-        if offset.shape != (6,) or not np.allclose(pose_from_ur(offset), self._T_flange_tcp, atol=1e-6):
-            self._latch(f"TCP offset on the controller {offset.tolist()} differs from the configured {tcp}")
+        try:
+            self._check_state("connect")
+            tcp = [float(v) for v in pose_to_ur(self._T_flange_tcp)]
+            if not self._call("setTcp", tcp):
+                self._latch("the controller refused setTcp")
+            offset = np.asarray(self._call("getTCPOffset"), dtype=float)
+            if offset.shape != (6,) or not np.allclose(pose_from_ur(offset), self._T_flange_tcp, atol=1e-6):
+                self._latch(f"TCP offset on the controller {offset.tolist()} differs from the configured {tcp}")
+        except BaseException:
+            # connect raised, so no `with` block will call disconnect: close the RTDE interfaces here
+            self.disconnect()
+            raise
 
     def disconnect(self) -> None:
         control, receive = self._control, self._receive

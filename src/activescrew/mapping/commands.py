@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
+import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -109,19 +110,27 @@ def _outputs(
     title: str,
     truth_positions: Any = None,
 ) -> None:
+    from activescrew.active.commands import json_text
+    from activescrew.atomic import write_text_atomically
     from activescrew.mapping.picture import draw_map
 
     if args.json_out:
-        Path(args.json_out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json_out).write_text(json.dumps(payload, indent=1))
+        write_text_atomically(args.json_out, json_text(payload))
         print(f"JSON: {args.json_out}")
     if args.report:
         folder = Path(args.report)
         folder.mkdir(parents=True, exist_ok=True)
-        (folder / "map.json").write_text(json.dumps(payload, indent=1))
-        (folder / "plan.json").write_text(json.dumps(result.plan.to_json(), indent=1))
-        png = draw_map(folder / "map.png", result, patches, title, truth_positions)
-        print(f"report: {folder / 'map.json'}, {png}")
+        # the picture first, under a temporary name: when drawing fails, an earlier report stays whole
+        tmp_png = folder / f".map.{os.getpid()}.tmp.png"
+        try:
+            draw_map(tmp_png, result, patches, title, truth_positions)
+            texts = {"map.json": json_text(payload), "plan.json": json_text(result.plan.to_json())}
+            for name, text in texts.items():
+                write_text_atomically(folder / name, text)
+            os.replace(tmp_png, folder / "map.png")
+        finally:
+            tmp_png.unlink(missing_ok=True)
+        print(f"report: {folder / 'map.json'}, {folder / 'map.png'}")
 
 
 def _summary(result: Any, truth: dict[str, Any] | None, label: str) -> None:
@@ -159,8 +168,13 @@ def _summary(result: Any, truth: dict[str, Any] | None, label: str) -> None:
 def run_map(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    from activescrew.active.commands import check_cell_options, check_detector_options, check_output_paths, check_seed
     from activescrew.mapping.scan import MapConfig
 
+    check_cell_options(args)
+    check_detector_options(args)
+    check_seed(args)
+    check_output_paths(json_out=args.json_out, report=args.report)
     if args.look_past_views < 0:
         raise SystemExit(f"--look-past-views must be >= 0, got {args.look_past_views}")
     if args.confirm_views < 0:
@@ -256,7 +270,12 @@ def _parse_box(text: str | None) -> tuple[list[float], list[float]]:
         raise SystemExit(f"--pack-box: expected 6 numbers separated by commas, got {text!r}") from None
     if len(values) != 6:
         raise SystemExit(f"--pack-box: expected 6 numbers (m), got {len(values)} in {text!r}")
-    return values[:3], values[3:]
+    if not all(math.isfinite(v) for v in values):
+        raise SystemExit(f"--pack-box: the numbers must be finite, got {text!r}")
+    lo, hi = values[:3], values[3:]
+    if not all(h > low for low, h in zip(lo, hi, strict=True)):
+        raise SystemExit(f"--pack-box: xmax,ymax,zmax must exceed xmin,ymin,zmin, got {text!r}")
+    return lo, hi
 
 
 def _ask_operator(index: int, T_ref_base: Any) -> bool:
@@ -278,19 +297,17 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
             "--hand-eye FILE is required on the real cell (run `activescrew calibrate hand-eye` first)"
         )
     box = None if args.pack_box == "view" else _parse_box(args.pack_box)
-    from activescrew.active.commands import load_box_refiner, load_detector
+    from activescrew.active.commands import load_box_refiner, load_detector, load_limits, make_arm
     from activescrew.hardware.interfaces import FrameError
     from activescrew.hardware.realsense import RealSenseCamera, RealSenseConfig
-    from activescrew.hardware.safety import SafetyLimits
-    from activescrew.hardware.ur import URArm, URConfig
     from activescrew.mapping.plan import ik_reachability, patches_from_box, plan_scan, straight_path_reachability
     from activescrew.mapping.scan import PackMapper
 
-    limits = SafetyLimits.from_file(args.limits) if args.limits else SafetyLimits()
+    limits = load_limits(args.limits)
     print(limits.describe())
     detector, label = with_verifier(args, *load_detector(args.weights, args.conf, args.flip_tta))
     refiner, _ = load_box_refiner(args)  # before connecting: a bad path fails with the arm untouched
-    arm = URArm(URConfig(host=args.host, hand_eye_file=Path(args.hand_eye), limits=limits))
+    arm = make_arm(args.host, args.hand_eye, limits)
     camera = RealSenseCamera(RealSenseConfig())
     with arm, camera:
         if box is None:  # --pack-box view: the frame at the pose the operator left the arm in

@@ -49,8 +49,8 @@ def nearest_neighbour(cost: FloatArray, start: int = 0) -> list[int]:
     left = np.ones(n, dtype=bool)
     left[start] = False
     while left.any():
-        row = np.where(left, cost[order[-1]], np.inf)
-        nxt = int(np.argmin(row))
+        candidates = np.flatnonzero(left)  # (an argmin over the whole row could pick a visited screw)
+        nxt = int(candidates[np.argmin(cost[order[-1], candidates])])
         order.append(nxt)
         left[nxt] = False
     return order

@@ -71,7 +71,8 @@ def draw_map(
         ax.set_xlim(mid[0] - span / 2, mid[0] + span / 2)
         ax.set_ylim(mid[1] - span / 2, mid[1] + span / 2)
         ax.set_zlim(max(mid[2] - span / 2, -50), mid[2] + span / 2)
-    ax.legend(loc="upper left", fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # an empty map has nothing to label
+        ax.legend(loc="upper left", fontsize=8)
     ax.view_init(elev=55, azim=-135)
     fig.tight_layout()
     fig.savefig(out, dpi=110)

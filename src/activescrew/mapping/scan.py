@@ -243,7 +243,7 @@ class MapResult:
         }
 
     def to_json(self) -> dict[str, Any]:
-        """The map.json block: screws (in visiting order) and the cycle figures."""
+        """The map.json block: screws (by id, each with its place in the visiting `order`) and the cycle figures."""
         rank = {screw_index: k for k, screw_index in enumerate(self.order)}
         screws = []
         for i, s in enumerate(self.screws):

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -51,6 +53,33 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 }
 
 
+# numeric parameters: name -> (lowest allowed, whether the lowest is allowed itself, unit)
+_PARAMETER_RANGES: dict[str, tuple[float, bool, str]] = {
+    "slop_s": (0.0, True, "s"),
+    "max_pair_age_s": (0.0, True, "s (0 disables the check)"),
+    "depth_scale_m": (0.0, False, "m per unit"),
+    "margin_px": (0.0, True, "px"),
+    "min_background_points": (3.0, True, "points (a plane needs 3)"),
+    "ransac_threshold_m": (0.0, False, "m"),
+    "marker_length_m": (0.0, False, "m"),
+}
+
+
+def parameter_problem(name: str, value: Any) -> str | None:
+    """Why ``value`` is not a usable value of the node parameter ``name``; None when it is."""
+    if name not in _PARAMETER_RANGES:
+        return None
+    low, inclusive, unit = _PARAMETER_RANGES[name]
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return f"parameter {name} = {value!r}: not a number"
+    ok = math.isfinite(v) and (v >= low if inclusive else v > low)
+    if not ok:
+        return f"parameter {name} = {value!r}: must be {'>=' if inclusive else '>'} {low:g} {unit}"
+    return None
+
+
 def ros_environment_defaults() -> None:
     """Environment the PyPI ROS 2 wheels need, set unless the user chose otherwise.
 
@@ -88,7 +117,7 @@ def make_node(
     ``box_refiner`` tightens the detector's boxes before localisation."""
     import rclpy.node
     from geometry_msgs.msg import Point, Pose, PoseArray, Quaternion
-    from rcl_interfaces.msg import ParameterDescriptor
+    from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
     from rclpy.parameter import Parameter
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import CameraInfo, Image
@@ -102,6 +131,8 @@ def make_node(
         def __init__(self) -> None:
             overrides = [Parameter(k, value=v) for k, v in (parameter_overrides or {}).items()]
             super().__init__(NODE_NAME, parameter_overrides=overrides, **node_kwargs)
+            # checks the overrides as they are declared and every later change (ros2 param set)
+            self.add_on_set_parameters_callback(self._check_parameters)
             for name, (default, description) in PARAMETERS.items():
                 self.declare_parameter(name, default, ParameterDescriptor(description=description))
             self.detector = detector
@@ -128,6 +159,13 @@ def make_node(
                 f"listening on {colour_topic}, {depth_topic}, {info_topic}; "
                 f"continuous={bool(self._param('continuous'))}"
             )
+
+        def _check_parameters(self, parameters: list[Any]) -> Any:
+            for p in parameters:
+                reason = parameter_problem(p.name, p.value)
+                if reason is not None:
+                    return SetParametersResult(successful=False, reason=reason)
+            return SetParametersResult(successful=True)
 
         def _param(self, name: str) -> Any:
             return self.get_parameter(name).value
@@ -219,6 +257,18 @@ def make_node(
                     f"size mismatch: colour is {rgb.shape[1]}x{rgb.shape[0]}, depth is "
                     f"{depth.shape[1]}x{depth.shape[0]}; subscribe to depth aligned to colour"
                 )
+            colour_frame, depth_frame = str(pair.colour.header.frame_id), str(pair.depth.header.frame_id)
+            if colour_frame and depth_frame and colour_frame != depth_frame:
+                raise ConversionError(
+                    f"frame mismatch: colour is in {colour_frame!r}, depth in {depth_frame!r}; subscribe to "
+                    "depth aligned to colour"
+                )
+            info_frame = str(info.header.frame_id)
+            if colour_frame and info_frame and info_frame != colour_frame:
+                raise ConversionError(
+                    f"frame mismatch: camera_info is for {info_frame!r}, colour is in {colour_frame!r}; "
+                    "subscribe to the colour stream's camera_info"
+                )
             intrinsics = camera_info_to_intrinsics(info)
             if (intrinsics.height, intrinsics.width) != rgb.shape[:2]:
                 raise ConversionError(
@@ -274,10 +324,16 @@ def spin(detector: ScrewDetector, ros_args: list[str] | None = None, box_refiner
     """Initialise rclpy with ``ros_args`` (e.g. a params file), run the node until Ctrl-C."""
     ros_environment_defaults()
     import rclpy
+    from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException
 
     rclpy.init(args=["activescrew", *(ros_args or [])])
-    node = make_node(detector, box_refiner=box_refiner)
+    try:
+        node = make_node(detector, box_refiner=box_refiner)
+    except ParameterException as exc:  # a bad value or type in --params (or --ros-args -p)
+        print(f"error: {exc}", file=sys.stderr)
+        rclpy.shutdown()
+        return 2
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -289,4 +345,4 @@ def spin(detector: ScrewDetector, ros_args: list[str] | None = None, box_refiner
     return 0
 
 
-__all__ = ["NODE_NAME", "PARAMETERS", "make_node", "ros_environment_defaults", "spin"]
+__all__ = ["NODE_NAME", "PARAMETERS", "make_node", "parameter_problem", "ros_environment_defaults", "spin"]

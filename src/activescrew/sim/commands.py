@@ -48,16 +48,22 @@ def run_sim(args: argparse.Namespace) -> int:
             )
         except ValueError as exc:
             raise SystemExit(f"activescrew sim dataset: {exc}") from None
-        with tqdm(total=cfg.images, unit="img", desc="sim dataset") as bar:
-            summary = write_dataset(args.out, cfg, progress=bar.update)
+        try:
+            with tqdm(total=cfg.images, unit="img", desc="sim dataset") as bar:
+                summary = write_dataset(args.out, cfg, progress=bar.update)
+        except FileExistsError as exc:
+            raise SystemExit(f"activescrew sim dataset: --out {exc}") from None
         print(f"wrote {summary['images']} images, {summary['annotations']} boxes "
               f"({summary['crowd']} crowd) to {summary['out']}")
         return 0
     if args.sim_command == "preview":
         from activescrew.sim.preview import write_montage
 
-        path = write_montage(args.out, seed=args.seed, tiles=args.tiles, tile_width=args.tile_width,
-                             boxes=args.boxes)
+        try:
+            path = write_montage(args.out, seed=args.seed, tiles=args.tiles, tile_width=args.tile_width,
+                                 boxes=args.boxes)
+        except ValueError as exc:
+            raise SystemExit(f"activescrew sim preview: {exc}") from None
         print(f"wrote {path}")
         return 0
     print("usage: activescrew sim {dataset,preview} ... (see --help)")

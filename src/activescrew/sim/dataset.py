@@ -8,11 +8,16 @@ Layout of ``out``:
   cameras.json             intrinsics (width, height, fx, fy, cx, cy, depth_scale) and every T_base_camera
 Screws seen with a visible fraction under the threshold are kept and marked ``iscrowd = 1`` (COCO)
 and ``<difficult>1</difficult>`` (VOC), so evaluation ignores rather than penalises them.
+``out`` must not exist or be empty: everything is written to a staging folder beside it that is moved
+to ``out`` only when complete, so a failed or interrupted run leaves no partial dataset at ``out``.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -58,6 +63,12 @@ class DatasetConfig:
             raise ValueError(f"DatasetConfig.oblique_deg must satisfy 0 <= low <= high < 90, got {self.oblique_deg}")
         if not 0.0 <= self.top_fraction <= 1.0:
             raise ValueError(f"DatasetConfig.top_fraction must be in [0, 1], got {self.top_fraction}")
+        self.sim_config()  # image size and crowd threshold are checked there
+
+    def sim_config(self) -> SimConfig:
+        """The simulated cell the images are rendered in."""
+        return SimConfig(width=self.width, height=self.height, render=RenderConfig(shadows=self.shadows),
+                         visible_fraction_threshold=self.visible_fraction_threshold)
 
 
 def _voc_xml(file_name: str, width: int, height: int, objects: list[tuple[ScrewTruth, bool]]) -> ET.ElementTree:
@@ -92,6 +103,12 @@ def _voc_xml(file_name: str, width: int, height: int, objects: list[tuple[ScrewT
     return tree
 
 
+def _imwrite(path: Path, image: np.ndarray) -> None:
+    """cv2.imwrite, which reports a failure (disk full, bad path) only by returning False."""
+    if not cv2.imwrite(str(path), image):
+        raise OSError(f"{path}: could not write the image")
+
+
 def _rle(mask: np.ndarray) -> dict[str, object]:
     from pycocotools import mask as mask_utils
 
@@ -101,13 +118,34 @@ def _rle(mask: np.ndarray) -> dict[str, object]:
 
 def write_dataset(out: str | Path, cfg: DatasetConfig,
                   progress: Callable[[int], None] | None = None) -> dict[str, object]:
-    """Render ``cfg.images`` frames into ``out`` (see the module docstring); returns a summary dict."""
-    out = Path(out)
+    """Render ``cfg.images`` frames into ``out`` (see the module docstring); returns a summary dict.
+
+    Raises FileExistsError when ``out`` exists and is not an empty directory (a dataset is never
+    written over or mixed into another one).
+    """
+    target = Path(out).resolve()
+    if target.exists() and (not target.is_dir() or any(target.iterdir())):
+        raise FileExistsError(f"{out}: already exists and is not an empty directory; choose a new output "
+                              "directory or remove this one")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=target.parent))
+    try:
+        summary = _write_dataset(staging, cfg, progress)
+        umask = os.umask(0)
+        os.umask(umask)
+        staging.chmod(0o777 & ~umask)  # mkdtemp made it private
+        os.replace(staging, target)  # also replaces an empty directory
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return {**summary, "out": str(out)}
+
+
+def _write_dataset(out: Path, cfg: DatasetConfig, progress: Callable[[int], None] | None) -> dict[str, object]:
     for sub in ("images", "depth", "Annotations"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng([cfg.seed, 11])
-    sim_cfg = SimConfig(width=cfg.width, height=cfg.height, render=RenderConfig(shadows=cfg.shadows),
-                        visible_fraction_threshold=cfg.visible_fraction_threshold)
+    sim_cfg = cfg.sim_config()
     images, annotations, frames = [], [], []
     cell: SimCell | None = None
     ann_id = 0
@@ -125,10 +163,10 @@ def write_dataset(out: str | Path, cfg: DatasetConfig,
             frame = cell.capture()
             truth = cell.ground_truth()
             name = f"{index:06d}.png"
-            cv2.imwrite(str(out / "images" / name), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+            _imwrite(out / "images" / name, cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
             unit = cell.config.depth_noise.depth_unit_m
             depth_u16 = np.clip(np.round(frame.depth_m / unit), 0, 65535).astype(np.uint16)
-            cv2.imwrite(str(out / "depth" / name), depth_u16)
+            _imwrite(out / "depth" / name, depth_u16)
             images.append({"id": index + 1, "file_name": name, "width": cfg.width, "height": cfg.height})
             screw_map = frame.meta["screw_id_map"]
             assert isinstance(screw_map, np.ndarray)
@@ -175,7 +213,7 @@ def write_dataset(out: str | Path, cfg: DatasetConfig,
     (out / "annotations.json").write_text(json.dumps(coco))
     cameras = {**intr.to_dict(), "depth_scale": unit, "frames": frames}
     (out / "cameras.json").write_text(json.dumps(cameras, indent=1))
-    return {"images": len(images), "annotations": len(annotations), "crowd": n_crowd, "out": str(out)}
+    return {"images": len(images), "annotations": len(annotations), "crowd": n_crowd}
 
 
 def _sample_view(cell: SimCell, view: str, rng: np.random.Generator,

@@ -14,6 +14,10 @@ from activescrew.sim.config import RenderConfig, SimConfig
 def write_montage(out: str | Path, seed: int = 0, tiles: int = 6, tile_width: int = 320,
                   boxes: bool = False, config: SimConfig | None = None) -> Path:
     """Render ``tiles`` views (alternating top and oblique, two packs) into a JPEG-quality PNG grid."""
+    if tiles < 1:
+        raise ValueError(f"--tiles must be >= 1, got {tiles}")
+    if tile_width < 1:
+        raise ValueError(f"--tile-width must be >= 1 px, got {tile_width}")
     rng = np.random.default_rng([seed, 21])
     if config is None:
         config = SimConfig(render=RenderConfig(shadows=True))

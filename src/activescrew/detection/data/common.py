@@ -34,10 +34,15 @@ class Sample:
     labels: np.ndarray  # [N] int64 class indices
     ignore: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.float32))  # [M, 4] ignore regions
     group: str = ""  # scene id: variants of one scene stay on one side of a split
+    # [M] int64 class of each ignore region: it excuses detections of that class only (COCO iscrowd)
+    ignore_labels: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def __post_init__(self) -> None:
         if not self.group:
             self.group = scene_group(self.image_path.name)
+        if len(self.ignore_labels) != len(self.ignore):
+            raise ValueError(f"{self.image_path}: {len(self.ignore)} ignore regions but "
+                             f"{len(self.ignore_labels)} ignore labels")
 
 
 def scene_group(file_name: str) -> str:
@@ -47,10 +52,11 @@ def scene_group(file_name: str) -> str:
 
 
 def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) px of a readable image; AnnotationError naming the file otherwise."""
+    """(width, height) px of a readable image as ``read_rgb`` returns it (EXIF orientation applied);
+    AnnotationError naming the file otherwise."""
     if not path.is_file():
         raise AnnotationError(f"{path}: image file not found")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise AnnotationError(f"{path}: unreadable image")
     return int(img.shape[1]), int(img.shape[0])

@@ -124,7 +124,8 @@ def load_dataset(
     if "train" in splits and splits.get("val"):
         train, val = splits["train"], splits["val"]
     else:
-        pool = splits.get("all", []) + splits.get("train", [])
+        # no usable train/val pair: split what there is (a folder with only valid/ or test/ included)
+        pool = splits.get("all", []) + splits.get("train", []) + splits.get("val", []) or splits.get("test", [])
         if len(pool) < 2:
             raise AnnotationError(f"{root}: need at least 2 images to split into train/val, found {len(pool)}")
         train, val = split_samples(pool, val_fraction, seed)
@@ -135,7 +136,11 @@ def _verified(samples: list[Sample], skip_bad: bool) -> list[Sample]:
     out = []
     for s in samples:
         try:
-            image_size(s.image_path)
+            size = image_size(s.image_path)
+            if size != (s.width, s.height):
+                warnings.warn(f"{s.image_path}: the annotation's <size> says {s.width}x{s.height} but the image is "
+                              f"{size[0]}x{size[1]} (EXIF orientation, or resized after labelling?); boxes are used "
+                              "as written", AnnotationWarning, stacklevel=2)
             out.append(s)
         except AnnotationError as exc:
             if not skip_bad:
@@ -150,7 +155,7 @@ def samples_to_coco(samples: Sequence[Sample], class_names: Sequence[str]) -> di
     anns: list[dict[str, Any]] = []
     for i, s in enumerate(samples, start=1):
         images.append({"id": i, "file_name": s.image_path.name, "width": s.width, "height": s.height})
-        for boxes, labels, crowd in ((s.boxes, s.labels, 0), (s.ignore, np.zeros(len(s.ignore), np.int64), 1)):
+        for boxes, labels, crowd in ((s.boxes, s.labels, 0), (s.ignore, s.ignore_labels, 1)):
             for b, lab in zip(boxes, labels, strict=True):
                 w, h = float(b[2] - b[0]), float(b[3] - b[1])
                 anns.append({"id": len(anns) + 1, "image_id": i, "category_id": int(lab) + 1,
@@ -160,7 +165,9 @@ def samples_to_coco(samples: Sequence[Sample], class_names: Sequence[str]) -> di
 
 
 def read_rgb(path: Path) -> np.ndarray:
-    """H x W x 3 uint8 RGB; AnnotationError naming the file if unreadable."""
+    """H x W x 3 uint8 RGB; AnnotationError naming the file if missing or unreadable."""
+    if not Path(path).is_file():
+        raise AnnotationError(f"{path}: image file not found")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise AnnotationError(f"{path}: unreadable image")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -17,9 +18,12 @@ def _number(node: object, tag: str, xml_path: Path) -> float:
     if el is None or el.text is None:
         raise AnnotationError(f"{xml_path}: missing <{tag}>")
     try:
-        return float(el.text.strip())
+        value = float(el.text.strip())
     except ValueError as exc:
         raise AnnotationError(f"{xml_path}: <{tag}> is not a number: {el.text!r}") from exc
+    if not math.isfinite(value):
+        raise AnnotationError(f"{xml_path}: <{tag}> is not a finite number: {el.text!r}")
+    return value
 
 
 def read_voc_file(xml_path: Path, class_names: Sequence[str], image_dirs: list[Path]) -> Sample:
@@ -40,7 +44,7 @@ def read_voc_file(xml_path: Path, class_names: Sequence[str], image_dirs: list[P
     width, height = int(_number(size, "width", xml_path)), int(_number(size, "height", xml_path))
     if width <= 0 or height <= 0:
         raise AnnotationError(f"{xml_path}: image size {width}x{height} is not positive")
-    boxes, labels, ignore = [], [], []
+    boxes, labels, ignore, ignore_labels = [], [], [], []
     for i, obj in enumerate(root.findall("object")):
         cls_el = obj.find("name")
         cls = (cls_el.text or "").strip() if cls_el is not None else ""
@@ -54,12 +58,14 @@ def read_voc_file(xml_path: Path, class_names: Sequence[str], image_dirs: list[P
         diff = obj.find("difficult")
         if diff is not None and (diff.text or "0").strip() == "1":
             ignore.append(box)
+            ignore_labels.append(class_names.index(cls))
         else:
             boxes.append(box)
             labels.append(class_names.index(cls))
     b, lab = clean_boxes(np.array(boxes, np.float32), np.array(labels, np.int64), width, height, xml_path)
-    ign, _ = clean_boxes(np.array(ignore, np.float32), np.zeros(len(ignore), np.int64), width, height, xml_path)
-    return Sample(image_path, width, height, b, lab, ign)
+    ign, ign_lab = clean_boxes(np.array(ignore, np.float32), np.array(ignore_labels, np.int64), width, height,
+                               xml_path)
+    return Sample(image_path, width, height, b, lab, ign, ignore_labels=ign_lab)
 
 
 def read_voc(root: Path, class_names: Sequence[str], skip_bad: bool = False) -> list[Sample]:

@@ -7,6 +7,7 @@ Layout: ``root/data.yaml`` (``names``) and ``root/<split>/images`` + ``root/<spl
 from __future__ import annotations
 
 import ast
+import math
 import warnings
 from pathlib import Path
 from typing import Any
@@ -52,8 +53,9 @@ def _parse_simple_yaml(text: str, path: Path) -> dict[str, Any]:
                 out[key] = cur
             elif ":" in item and key == "names":
                 k, _, v = item.partition(":")
-                cur_map: dict[int, Any] = out[key] if isinstance(out.get(key), dict) else {}
-                cur_map[int(k.strip())] = v.strip().strip("'\"")
+                cur_map: dict[Any, Any] = out[key] if isinstance(out.get(key), dict) else {}
+                k = k.strip()
+                cur_map[int(k) if k.isdigit() else k] = v.strip().strip("'\"")
                 out[key] = cur_map
         else:
             raise AnnotationError(f"{path}: cannot parse line {raw!r}")
@@ -62,7 +64,7 @@ def _parse_simple_yaml(text: str, path: Path) -> dict[str, Any]:
 
 def read_data_yaml(path: Path) -> list[str]:
     """Class names from a data.yaml (``names`` as a list or an index -> name map)."""
-    text = path.read_text()
+    text = _read_text(path)
     try:
         import yaml
 
@@ -73,12 +75,32 @@ def read_data_yaml(path: Path) -> list[str]:
         raise AnnotationError(f"{path}: invalid YAML: {exc}") from exc
     names = data.get("names") if isinstance(data, dict) else None
     if isinstance(names, dict):
-        names = [names[k] for k in sorted(names)]
+        # class index -> name; the indices must be 0..n-1 (YAML may give them as strings)
+        try:
+            by_index = {int(str(k).strip()): v for k, v in names.items()}
+        except ValueError:
+            raise AnnotationError(f"{path}: 'names' keys must be class indices, got {list(names)}") from None
+        if len(by_index) != len(names) or sorted(by_index) != list(range(len(names))):
+            raise AnnotationError(f"{path}: 'names' indices must be 0..{len(names) - 1}, got {list(names)}")
+        names = [by_index[k] for k in range(len(names))]
     if not isinstance(names, list) or not names:
         raise AnnotationError(f"{path}: no class 'names' list")
-    if "nc" in data and int(data["nc"]) != len(names):
-        raise AnnotationError(f"{path}: nc = {data['nc']} but {len(names)} names")
+    if "nc" in data:
+        try:
+            nc = int(data["nc"])
+        except (TypeError, ValueError):
+            raise AnnotationError(f"{path}: nc = {data['nc']!r} is not a whole number") from None
+        if nc != len(names):
+            raise AnnotationError(f"{path}: nc = {data['nc']} but {len(names)} names")
     return [str(n) for n in names]
+
+
+def _read_text(path: Path) -> str:
+    """A text file's contents; AnnotationError naming the file if it cannot be read as text."""
+    try:
+        return path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise AnnotationError(f"{path}: cannot read as text: {exc}") from exc
 
 
 def read_label_file(path: Path, num_classes: int, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -86,7 +108,7 @@ def read_label_file(path: Path, num_classes: int, width: int, height: int) -> tu
     if not path.is_file():
         return np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
     boxes, labels = [], []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(_read_text(path).splitlines(), start=1):
         parts = line.split()
         if not parts:
             continue
@@ -97,6 +119,8 @@ def read_label_file(path: Path, num_classes: int, width: int, height: int) -> tu
             cx, cy, w, h = (float(v) for v in parts[1:])
         except ValueError as exc:
             raise AnnotationError(f"{path}:{n}: not numbers: {line!r}") from exc
+        if not all(math.isfinite(v) for v in (cx, cy, w, h)):
+            raise AnnotationError(f"{path}:{n}: not finite numbers: {line!r}")
         if not 0 <= cls < num_classes:
             raise AnnotationError(f"{path}:{n}: unknown class {cls} (data.yaml has {num_classes})")
         boxes.append([(cx - w / 2) * width, (cy - h / 2) * height, (cx + w / 2) * width, (cy + h / 2) * height])

@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from activescrew.atomic import write_bytes_atomically
 from activescrew.detection.assigner import SimOTAAssigner
 from activescrew.detection.data.dataset import (
     DatasetIndex,
@@ -230,21 +231,12 @@ def save_state(run: Path, epoch: int, tensors: dict[str, Tensor], scalars: dict[
     sid = uuid.uuid4().hex
     stem = state_dir / f"epoch_{epoch:04d}"
     blob = save({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, metadata={"state_id": sid})
-    _atomic(stem.with_suffix(".safetensors"), blob)
-    _atomic(stem.with_suffix(".json"), json.dumps({**scalars, "state_id": sid}, indent=2).encode())
+    write_bytes_atomically(stem.with_suffix(".safetensors"), blob)
+    write_bytes_atomically(stem.with_suffix(".json"), json.dumps({**scalars, "state_id": sid}, indent=2).encode())
     for old in state_dir.glob("epoch_*"):
         if old.stem != stem.name:
             old.unlink(missing_ok=True)
     return stem.with_suffix(".json")
-
-
-def _atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def load_state(run: Path) -> tuple[dict[str, Tensor], dict[str, Any]]:
