@@ -462,3 +462,16 @@ def test_the_view_the_last_allowed_move_reached_counts_when_it_is_aligned():
     scene, arm = oblique_setup(0.0, 30.0)
     strict = run_loop(scene, arm, config=ActiveLoopConfig(max_iterations=1, angle_tolerance_deg=1e-6))
     assert strict.outcome == "not_converged" and strict.post_detected and len(strict.iterations) == 2
+
+
+def test_box_depth_of_a_box_partly_or_wholly_outside_the_image():
+    from activescrew.active.localize import box_depth_m
+
+    depth = np.full((100, 120), 0.5, dtype=np.float32)
+    depth[:, :4] = 0.3  # the columns 0-3 that a box over x in [-20, 4) covers
+    # the box's central half lies left of the image: its whole visible part is measured, never a slice
+    # counted from the right-hand side of the image
+    assert box_depth_m(depth, [-20, 40, 4, 60]) == pytest.approx(0.3)
+    assert box_depth_m(depth.T.copy(), [40, -20, 60, 4]) == pytest.approx(0.3)  # the same along v
+    assert box_depth_m(depth, [-40, -40, -10, -10]) == float("inf")
+    assert box_depth_m(depth, [130, 40, 150, 60]) == float("inf")

@@ -1,6 +1,10 @@
+import math
+
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from activescrew.geometry import plane as plane_module
 from activescrew.geometry.camera import Intrinsics, deproject, depth_to_points
@@ -218,3 +222,26 @@ def test_real_d435_floor_windows_give_consistent_normals(shared_data, index):
     assert max(spread) < 4.0
     # the floor faces the camera and is seen from above: normal has a component toward -y (image up)
     assert mean[1] < -0.3
+
+
+def test_few_inliers_with_a_large_subset_keeps_the_iteration_count_finite():
+    # t^n below ~1e-16 (here t ~ 0.01, n = 10): 1 - t^n rounds to 1 and log(1 - t^n) to 0
+    rng = np.random.default_rng(1)
+    pts = np.column_stack([rng.uniform(-0.05, 0.05, (3000, 2)), 0.3 + rng.normal(0, 0.01, 3000)])
+    fit = fit_plane_ransac(pts, threshold=1e-4, sample_size=10, seed=0)
+    assert angle_between(fit.normal, [0, 0, -1.0]) < np.radians(5)
+    assert fit.iterations == 1000  # k stays far above the cap
+
+
+@given(
+    ratio=st.floats(min_value=1e-12, max_value=1 - 1e-6),
+    probability=st.floats(min_value=0.5, max_value=0.999999),
+    sample_size=st.integers(min_value=3, max_value=12),
+)
+def test_required_iterations_is_finite_and_positive_for_any_inlier_ratio(ratio, probability, sample_size):
+    k = plane_module._required_iterations(ratio, probability, sample_size)
+    good = ratio**sample_size
+    assert k == 1.0 if good >= 1 - 1e-12 else np.isfinite(k) and k > 0
+    # the first k hypotheses fail together with probability (1 - t^n)^k = 1 - P
+    if good > 0 and np.isfinite(k) and k > 1.0:
+        assert k * math.log1p(-good) == pytest.approx(math.log(1 - probability), rel=1e-6)

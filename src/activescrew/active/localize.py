@@ -58,8 +58,9 @@ def box_depth_m(depth_m: NDArray[np.floating], box_xyxy: ArrayLike, min_depth_m:
     w, h = x2 - x1, y2 - y1
     h_img, w_img = depth_m.shape
     for shrink in (0.25, 0.0):
-        c0, c1 = int(max(x1 + shrink * w, 0)), int(min(np.ceil(x2 - shrink * w), w_img))
-        r0, r1 = int(max(y1 + shrink * h, 0)), int(min(np.ceil(y2 - shrink * h), h_img))
+        # clamped at 0 too: a negative end would index from the far side of the image
+        c0, c1 = int(max(x1 + shrink * w, 0)), int(min(max(np.ceil(x2 - shrink * w), 0), w_img))
+        r0, r1 = int(max(y1 + shrink * h, 0)), int(min(max(np.ceil(y2 - shrink * h), 0), h_img))
         patch = np.asarray(depth_m[r0:r1, c0:c1], dtype=float)
         valid = patch[np.isfinite(patch) & (patch >= min_depth_m)]
         if valid.size:

@@ -44,10 +44,16 @@ class OnnxModel:
         self.path = Path(path)
         self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
         self.input_name = self.session.get_inputs()[0].name
+        batch = self.session.get_inputs()[0].shape[0]
+        self.fixed_batch = batch if isinstance(batch, int) else None  # export_onnx(dynamic_batch=False): 1
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         array = images.detach().to("cpu", torch.float32).contiguous().numpy()
-        return torch.from_numpy(self.session.run(None, {self.input_name: array})[0])
+        step = self.fixed_batch or len(array)
+        if step == len(array) or len(array) % step:
+            return torch.from_numpy(self.session.run(None, {self.input_name: array})[0])
+        return torch.cat([torch.from_numpy(self.session.run(None, {self.input_name: array[i : i + step]})[0])
+                          for i in range(0, len(array), step)])
 
 
 class Detector:
@@ -126,9 +132,15 @@ class Detector:
             if "class_names" not in meta:
                 raise ValueError(f"{p}: no activescrew metadata (class names); export it with export_onnx")
         else:
-            from activescrew.detection.checkpoint import load_checkpoint
+            from activescrew.detection.checkpoint import _stem, load_checkpoint
 
             model, meta = load_checkpoint(p, device=overrides.get("device", "cpu"))
+            p = _stem(p).with_suffix(".json")  # the file that holds the class names
+            meta["num_classes"] = model.num_classes
+        names, num = meta["class_names"], meta.get("num_classes")
+        if not isinstance(names, list) or (num is not None and len(names) != num):
+            count = f"{len(names)} names" if isinstance(names, list) else repr(names)
+            raise ValueError(f"{p}: class_names has {count} but the model predicts {num} classes")
         kwargs: dict[str, Any] = {
             "input_size": tuple(meta.get("input_size") or (416, 416)),
             "channel_order": meta.get("channel_order", "rgb"),

@@ -326,8 +326,10 @@ def save_epoch(
 
     info = {**meta, "epoch": epoch + 1, "metrics": history[-1]}
     save_net(run / "last", net, info)
-    if score > best:
-        best = score
+    # best == -inf: no epoch had a score yet (the verifier's start, or no validation samples to score
+    # on); keep the newest as ``best`` then rather than never writing one
+    if score > best or best == -math.inf:
+        best = score if score > best else best
         save_net(run / "best", net, info)
     write_history(run / "history.csv", history)
     opt_tensors, opt_scalars = optimizer_to_flat(opt)

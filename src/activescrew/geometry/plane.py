@@ -193,7 +193,9 @@ def _required_iterations(inlier_ratio: float, probability: float, sample_size: i
         return 1.0
     if good <= 0.0:
         return np.inf
-    return math.log(1.0 - probability) / math.log(1.0 - good)
+    # 1 - t^n rounds to 1 when t^n < ~1e-16 (few inliers, n > 3): log1p keeps k finite there
+    log_miss = math.log(1.0 - good) if good > 1e-9 else math.log1p(-good)
+    return math.log(1.0 - probability) / log_miss
 
 
 def fit_plane_ransac(

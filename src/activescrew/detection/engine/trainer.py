@@ -352,6 +352,16 @@ def precise_bn(model: nn.Module, samples: list, img_size: int, rt: Runtime, chan
 # ---------------------------------------------------------------- the loop
 
 
+def epoch_order(seed: int, epoch: int, n: int, rank: int = 0, world_size: int = 1) -> np.ndarray:
+    """This rank's share of epoch ``epoch``'s shuffled sample order. Under DDP the order is padded by
+    wrapping round (as ``DistributedSampler`` does) so that every rank gets the same number of samples,
+    hence of steps: DDP's gradient all-reduce pairs the ranks' steps one to one."""
+    order = np.random.default_rng((seed, epoch, 1)).permutation(n)
+    if world_size > 1:
+        order = np.resize(order, math.ceil(n / world_size) * world_size)
+    return order[rank::world_size]
+
+
 def _batches(ds: TrainDataset, order: np.ndarray, batch_size: int, workers: int) -> Iterator[Any]:
     if workers == 0:
         for start in range(0, len(order), batch_size):
@@ -390,6 +400,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
     model, opt, channel_order = build_training(cfg, len(names), rt)
     ema = ModelEMA(model, cfg.ema_decay) if cfg.ema else None
     start_epoch, it, best = 0, 0, -1.0
+    scalars: dict[str, Any] = {}
     history: list[dict[str, Any]] = []
     if resume is not None:
         tensors, scalars = load_state(run)
@@ -402,6 +413,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
         start_epoch, it, best = int(scalars["epoch"]) + 1, int(scalars["iteration"]), float(scalars["best_map75"])
         history = list(scalars.get("history", []))
         channel_order = str(scalars.get("channel_order", channel_order))
+        best = max(best, _recorded_best(run))
     if is_main:
         run.mkdir(parents=True, exist_ok=True)
         (run / "config.json").write_text(cfg.to_json() + "\n")
@@ -411,8 +423,10 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
             model, device_ids=[rt.device.index] if rt.device.type == "cuda" else None)
     train_ds = TrainDataset(data.train, cfg.img_size, cfg.augment, cfg.seed, channel_order)
     per_rank = max(1, cfg.batch_size // rt.world_size)
-    iters_per_epoch = math.ceil(len(train_ds) / cfg.batch_size)
+    iters_per_epoch = math.ceil(math.ceil(len(train_ds) / rt.world_size) / per_rank)  # steps per rank
     step = TrainStep(ddp_model, opt, rt, ema)
+    if resume is not None and step.scaler is not None and scalars.get("grad_scaler"):
+        step.scaler.load_state_dict(scalars["grad_scaler"])  # fp16 loss scale and its growth counter
     writer = _tensorboard(run) if is_main else None
     meta_base = {"class_names": names, "input_size": [cfg.img_size, cfg.img_size], "channel_order": channel_order,
                  "train_config": json.loads(cfg.to_json()), "dataset_format": data.format}
@@ -424,8 +438,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
         train_ds.set_epoch(epoch, mosaic=not no_aug)
         loss_mod = _unwrap(model).loss_fn
         loss_mod.use_l1 = no_aug  # type: ignore[union-attr]
-        order = np.random.default_rng((cfg.seed, epoch, 1)).permutation(len(train_ds))
-        order = order[rt.rank :: rt.world_size]
+        order = epoch_order(cfg.seed, epoch, len(train_ds), rt.rank, rt.world_size)
         sums = dict.fromkeys(LOSS_KEYS, 0.0)
         n = 0
         t0 = time.perf_counter()
@@ -481,6 +494,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
             save_state(run, epoch, tensors, {
                 "format": STATE_FORMAT, "epoch": epoch, "iteration": it, "best_map75": best,
                 "ema_updates": ema.updates if ema is not None else 0, "optimizer": opt_s,
+                "grad_scaler": step.scaler.state_dict() if step.scaler is not None else None,
                 "history": history, "channel_order": channel_order, "config": asdict(cfg)})
             _plots(run, history, metrics, names)
         if stop_after_epoch is not None and epoch + 1 >= stop_after_epoch:
@@ -488,6 +502,16 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
     if writer is not None:
         writer.close()
     return metrics
+
+
+def _recorded_best(run: Path) -> float:
+    """The mAP75 that ``best.json`` records (-1 when there is none): a kill after ``best`` was written but
+    before the epoch's state leaves the state's best below it, and a resumed epoch must not replace that
+    ``best`` by a worse one."""
+    try:
+        return float(json.loads((run / "best.json").read_text())["metrics"]["mAP75"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return -1.0
 
 
 def _random_resize(images: Tensor, targets: list[dict[str, Tensor]], cfg: TrainConfig, epoch: int, it: int
