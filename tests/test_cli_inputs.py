@@ -179,3 +179,11 @@ def test_map_report_of_an_empty_map(tmp_path):
     _outputs(args, {"screws": [], "cycle": {"total_s": float("nan")}}, result, None, "t")
     assert json.loads((tmp_path / "j" / "map.json").read_text()) == {"screws": [], "cycle": {"total_s": None}}
     assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["map.json", "map.png", "plan.json"]
+
+
+@pytest.mark.parametrize("command", [["run", "--sim"], ["map", "--sim"]])
+def test_weights_that_are_no_checkpoint_are_refused_naming_the_option(tmp_path, command):
+    (tmp_path / "notes.txt").write_text("not a checkpoint")
+    for weights, why in ((tmp_path, "not found"), (tmp_path / "notes.txt", "")):
+        with pytest.raises(SystemExit, match=f"--weights {weights}: .*{why}"):
+            main([*command, "--weights", str(weights)])

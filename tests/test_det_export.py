@@ -246,6 +246,17 @@ def test_checkpoint_round_trip(tmp_path: Path) -> None:
     assert det.input_size == (128, 160) and det.class_names == ["hex_screw", "hex_nut"]
 
 
+@pytest.mark.parametrize("given", ["screws.v2", "screws.v2.json", "screws.v2.safetensors"])
+def test_a_checkpoint_name_with_a_dot_keeps_its_whole_name(tmp_path: Path, given: str) -> None:
+    model = _trained_looking()
+    weights, sidecar = save_checkpoint(tmp_path / "screws.v2", model, {"class_names": ["hex_screw", "hex_nut"]})
+    assert (weights.name, sidecar.name) == ("screws.v2.safetensors", "screws.v2.json")
+    save_checkpoint(tmp_path / "screws", build_model("yolox-nano", 3), {})  # a neighbour the old rule hit
+    loaded, meta = load_checkpoint(tmp_path / given)
+    assert meta["num_classes"] == 2 and loaded.num_classes == 2
+    assert Detector.from_checkpoint(tmp_path / given).class_names == ["hex_screw", "hex_nut"]
+
+
 def test_checkpoint_errors(tmp_path: Path) -> None:
     model = _trained_looking()
     with pytest.raises(ValueError, match="class_names"):

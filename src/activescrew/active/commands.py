@@ -201,7 +201,7 @@ def load_box_refiner(args: argparse.Namespace) -> tuple[Any, str]:
     from activescrew.models import DEFAULT_BOX_REFINER
 
     path = Path(choice) if choice else DEFAULT_BOX_REFINER
-    if not path.exists() and not path.with_suffix(".safetensors").exists():
+    if not path.exists() and not path.with_name(path.name + ".safetensors").exists():
         if choice:
             raise SystemExit(f"--box-refiner {choice}: not found (train one with `activescrew train-refiner`)")
         return None, "depth rule (perception/refine.py; no shipped refiner)"
@@ -218,14 +218,17 @@ def load_detector(weights: str | None, conf: float, flip_tta: bool = True) -> tu
     from activescrew.models import DEFAULT_WEIGHTS
 
     path = Path(weights) if weights else DEFAULT_WEIGHTS
-    if not path.exists() and not path.with_suffix(".safetensors").exists():
+    if not path.exists() and not path.with_name(path.name + ".safetensors").exists():
         raise SystemExit(
             f"detector weights {path} not found. Train one with `activescrew train` and pass --weights, "
             "or, in simulation, use --truth-detector."
         )
     from activescrew.detection.detector import Detector
 
-    detector = Detector.from_checkpoint(path, conf_threshold=conf, flip_tta=flip_tta)
+    try:
+        detector = Detector.from_checkpoint(path, conf_threshold=conf, flip_tta=flip_tta)
+    except (FileNotFoundError, ValueError) as exc:  # a folder, a file of another kind, a corrupt one
+        raise SystemExit(f"--weights {path}: {exc}") from None
     return detector, f"YOLOX checkpoint {path}" + (" with flip test-time augmentation" if flip_tta else "")
 
 

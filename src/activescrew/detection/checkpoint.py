@@ -45,6 +45,13 @@ def _stem(path: str | os.PathLike[str]) -> Path:
     return p.with_suffix("") if p.suffix in (".safetensors", ".json") else p
 
 
+def checkpoint_file(path: str | os.PathLike[str], extension: str) -> Path:
+    """``<stem><extension>`` of a checkpoint given as its stem, its .json or its .safetensors: the
+    extension is appended, so a stem with a dot in its name (``runs/screws.v2``) keeps its whole name."""
+    stem = _stem(path)
+    return stem.with_name(stem.name + extension)
+
+
 def _unwrap(model: nn.Module) -> YOLOX:
     inner = getattr(model, "module", model)  # DistributedDataParallel / EMA wrappers
     if not isinstance(inner, YOLOX):
@@ -78,8 +85,7 @@ def save_checkpoint(
     except TypeError as exc:
         raise ValueError(f"checkpoint meta is not JSON-serialisable: {exc}") from exc
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in net.state_dict().items()}
-    weights = stem.with_suffix(".safetensors")
-    sidecar = stem.with_suffix(".json")
+    weights, sidecar = checkpoint_file(stem, ".safetensors"), checkpoint_file(stem, ".json")
     write_bytes_atomically(weights, save(tensors, metadata={"format": FORMAT, "model": net.name}))
     write_bytes_atomically(sidecar, (text + "\n").encode())
     return weights, sidecar
@@ -100,7 +106,7 @@ def read_sidecar(sidecar: Path, what: str = "checkpoint metadata") -> dict[str, 
 
 def read_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The JSON sidecar of one of our checkpoints (``path`` is the stem, the .json or the .safetensors)."""
-    sidecar = _stem(path).with_suffix(".json")
+    sidecar = checkpoint_file(path, ".json")
     meta = read_sidecar(sidecar)
     for key in ("model", "num_classes"):
         if key not in meta:
@@ -117,13 +123,13 @@ def load_checkpoint(
 ) -> tuple[YOLOX, dict[str, Any]]:
     """Load one of our checkpoints; returns the model (eval mode) and its metadata dict."""
     meta = read_meta(path)
-    weights = _stem(path).with_suffix(".safetensors")
+    weights = checkpoint_file(path, ".safetensors")
     if not weights.is_file():
         raise FileNotFoundError(f"checkpoint weights {weights} not found")
     try:
         model = build_model(str(meta["model"]), int(meta["num_classes"]))
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{_stem(path).with_suffix('.json')}: {exc}") from exc
+        raise ValueError(f"{checkpoint_file(path, '.json')}: {exc}") from exc
     state = _load_safetensors(weights, device=str(device))
     try:
         model.load_state_dict(state, strict=True)
@@ -244,7 +250,7 @@ def save_crop_net(
     stem.parent.mkdir(parents=True, exist_ok=True)
     info = {**meta, "format": fmt, "format_version": version, "config": asdict(config)}
     tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    weights, sidecar = stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+    weights, sidecar = checkpoint_file(stem, ".safetensors"), checkpoint_file(stem, ".json")
     write_bytes_atomically(weights, save(tensors, metadata={"format": fmt}))
     write_bytes_atomically(sidecar, (json.dumps(info, indent=2, sort_keys=True) + "\n").encode())
     return weights, sidecar
@@ -256,7 +262,7 @@ def load_crop_net(
     """A network saved by ``save_crop_net`` in format ``fmt`` (eval mode) and its metadata; ``build``
     makes the empty network from the saved config dict; errors name the file and ``what`` it should be."""
     stem = _stem(path)
-    sidecar, weights = stem.with_suffix(".json"), stem.with_suffix(".safetensors")
+    sidecar, weights = checkpoint_file(stem, ".json"), checkpoint_file(stem, ".safetensors")
     meta = read_sidecar(sidecar, f"{what} file")
     if not weights.is_file():
         raise FileNotFoundError(f"{what} file {weights} not found")

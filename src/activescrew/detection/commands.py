@@ -382,14 +382,14 @@ def run_train_verifier(args: argparse.Namespace) -> int:
 
 def _detector_classes(weights: str | None) -> tuple[str, ...]:
     """The class names of a detector checkpoint (default: the shipped model), from its JSON sidecar."""
-    from activescrew.detection.checkpoint import _stem, read_sidecar
+    from activescrew.detection.checkpoint import checkpoint_file, read_sidecar
     from activescrew.models import DEFAULT_WEIGHTS
 
     path = Path(weights) if weights else DEFAULT_WEIGHTS
     if path.suffix == ".onnx":
         raise ValueError(f"--weights {path}: give the detector's .safetensors checkpoint, not an ONNX export")
-    meta = read_sidecar(_stem(path).with_suffix(".json"), "detector checkpoint")
+    meta = read_sidecar(checkpoint_file(path, ".json"), "detector checkpoint")
     names = meta.get("class_names")
     if not isinstance(names, list) or not names:
-        raise ValueError(f"{_stem(path).with_suffix('.json')}: no class_names")
+        raise ValueError(f"{checkpoint_file(path, '.json')}: no class_names")
     return tuple(str(n) for n in names)

@@ -132,10 +132,10 @@ class Detector:
             if "class_names" not in meta:
                 raise ValueError(f"{p}: no activescrew metadata (class names); export it with export_onnx")
         else:
-            from activescrew.detection.checkpoint import _stem, load_checkpoint
+            from activescrew.detection.checkpoint import checkpoint_file, load_checkpoint
 
             model, meta = load_checkpoint(p, device=overrides.get("device", "cpu"))
-            p = _stem(p).with_suffix(".json")  # the file that holds the class names
+            p = checkpoint_file(p, ".json")  # the file that holds the class names
             meta["num_classes"] = model.num_classes
         names, num = meta["class_names"], meta.get("num_classes")
         if not isinstance(names, list) or (num is not None and len(names) != num):

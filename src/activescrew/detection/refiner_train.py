@@ -25,6 +25,7 @@ import torch
 from torch import Tensor, nn
 from torchvision.ops import box_iou
 
+from activescrew.atomic import write_bytes_atomically, write_text_atomically
 from activescrew.detection.losses import elementwise_iou
 from activescrew.detection.refiner import (
     BoxRefinerNet,
@@ -180,7 +181,6 @@ def warmup_cosine_lr(peak_lr: float, epochs: int, it: int, per_epoch: int) -> fl
 def cached_samples(path: Path, make: Any) -> dict[str, Tensor]:
     from safetensors.torch import load_file, save
 
-    from activescrew.atomic import write_bytes_atomically
 
     if path.is_file():
         return dict(load_file(str(path)))
@@ -278,7 +278,7 @@ def prepare_crop_run(
         torch.set_num_threads(cfg.threads)
     run = Path(resume) if resume is not None else Path(cfg.out)
     run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(cfg.to_json() + "\n")
+    write_text_atomically(run / "config.json", cfg.to_json() + "\n")
 
     @functools.cache
     def samples_detector() -> Any:

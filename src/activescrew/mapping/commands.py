@@ -74,7 +74,7 @@ def load_verifier_option(args: argparse.Namespace) -> tuple[Any, str]:
 
     choice = getattr(args, "verifier", None)
     path = Path(choice) if choice else DEFAULT_VERIFIER
-    if not path.exists() and not path.with_suffix(".safetensors").exists():
+    if not path.exists() and not path.with_name(path.name + ".safetensors").exists():
         if choice:
             raise SystemExit(f"--verifier {choice}: not found (train one with `activescrew train-verifier`)")
         return None, "none"

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from activescrew.atomic import write_bytes_atomically
+from activescrew.atomic import write_bytes_atomically, write_text_atomically
 from activescrew.detection.assigner import SimOTAAssigner
 from activescrew.detection.data.dataset import (
     DatasetIndex,
@@ -416,7 +416,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
         best = max(best, _recorded_best(run))
     if is_main:
         run.mkdir(parents=True, exist_ok=True)
-        (run / "config.json").write_text(cfg.to_json() + "\n")
+        write_text_atomically(run / "config.json", cfg.to_json() + "\n")
     ddp_model: nn.Module = model
     if rt.world_size > 1:
         ddp_model = nn.parallel.DistributedDataParallel(
@@ -484,7 +484,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
                 best = float(row["mAP75"])
                 save_checkpoint(run / "best", eval_model, meta)
                 if metrics:
-                    (run / "best_metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2))
+                    write_text_atomically(run / "best_metrics.json", json.dumps(_jsonable(metrics), indent=2))
             tensors = {f"model.{k}": v for k, v in _unwrap(model).state_dict().items()}
             if ema is not None:
                 tensors.update({f"ema.{k}": v for k, v in ema.module.state_dict().items()})
