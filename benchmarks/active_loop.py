@@ -22,14 +22,19 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--scenes", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=10_000, help="first held-out pack seed")
-    parser.add_argument("--weights", help="detector checkpoint; default: the shipped model")
-    parser.add_argument("--truth-detector", action="store_true", help="detector double reading the sim's truth")
+    parser.add_argument("--scenes", type=int, default=20, help="held-out packs, one episode each (20)")
+    parser.add_argument("--seed", type=int, default=10_000, help="first held-out pack seed (10000)")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--weights", help="detector checkpoint; default: the shipped model")
+    which.add_argument("--truth-detector", action="store_true", help="detector double reading the sim's truth")
     parser.add_argument("--box-refiner", help="box-refiner checkpoint or 'depth'; default: the shipped refiner")
     parser.add_argument("--no-flip-tta", action="store_true", help="network once per frame, not also mirrored")
     parser.add_argument("--json", help="write per-scene rows here")
     args = parser.parse_args()
+    if args.scenes < 1:
+        parser.error(f"--scenes must be >= 1, got {args.scenes}")
+    if args.truth_detector and args.no_flip_tta:
+        parser.error("--no-flip-tta is for the network; the truth double (--truth-detector) runs no network")
     args.no_box_refinement = False
 
     from tqdm import tqdm
@@ -85,7 +90,10 @@ def main() -> None:
     position = stat([r["target_position_error_mm"] for r in rows])
     print(f"| target position error, truth (mm) | {position} | <= 1.5 (median) |")
     print(f"| perception per iteration, no network (ms) | {stat(perception)} | <= 30 |")
-    print(f"| network forward per iteration (ms) | {stat(detect)} | reported |")
+    if network is None:  # the double's detect call reads the simulator's truth: no network runs
+        print(f"| truth double's detect call per iteration, no network (ms) | {stat(detect)} | reported |")
+    else:
+        print(f"| network forward per iteration (ms) | {stat(detect)} | reported |")
     refine = [x for r in rows for x in r["refine_ms"]]
     print(f"| post-detection box refinement, once per run (ms) | {stat(refine)} | reported |")
     if args.json:

@@ -82,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=10, help="timed rounds (default 10)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed calls per function first (default 2)")
     args = parser.parse_args(argv)
+    for flag, value, least in (("--threads", args.threads, 1), ("--runs", args.runs, 1), ("--warmup", args.warmup, 0)):
+        if value < least:
+            parser.error(f"{flag} must be >= {least}, got {value}")
     cpu_kernels.enable_kernels(True)
     if cpu_kernels.load_kernels() is None:
         print(f"the kernels cannot run here: {cpu_kernels.unavailable_reason()}", file=sys.stderr)

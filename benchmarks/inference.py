@@ -80,16 +80,37 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--models", default="yolox-nano,yolox-tiny,yolox-s")
-    parser.add_argument("--sizes", default="416,640", help="square input sides, px")
-    parser.add_argument("--runs", type=int, default=10)
-    parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=2, help="torch and ONNX Runtime intra-op threads")
-    parser.add_argument("--num-classes", type=int, default=2)
+    parser.add_argument("--models", default="yolox-nano,yolox-tiny,yolox-s",
+                        help="comma-separated YOLOX variants (yolox-nano,yolox-tiny,yolox-s)")
+    parser.add_argument("--sizes", default="416,640", help="comma-separated square input sides, px, multiples of 32")
+    parser.add_argument("--runs", type=int, default=10, help="timed rounds (10)")
+    parser.add_argument("--warmup", type=int, default=3, help="untimed calls per backend first (3)")
+    parser.add_argument("--threads", type=int, default=2, help="torch and ONNX Runtime intra-op threads (2)")
+    parser.add_argument("--num-classes", type=int, default=2, help="classes of the random-weight models (2)")
     parser.add_argument("--no-reference", action="store_true", help="skip pixeltable-yolox")
     parser.add_argument("--no-int8", action="store_true", help="skip the int8 ONNX model")
     parser.add_argument("--json", action="store_true", help="also print the rows as JSON")
     args = parser.parse_args(argv)
+    from activescrew.detection.models.build import canonical_name
+
+    models = []
+    for name in (m for m in args.models.split(",") if m.strip()):
+        try:
+            models.append(canonical_name(name))
+        except ValueError as exc:
+            parser.error(f"--models: {exc}")
+    if not models:
+        parser.error("--models: no model given")
+    try:
+        sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+    except ValueError:
+        parser.error(f"--sizes: comma-separated integers expected, got {args.sizes!r}")
+    if not sizes or any(s < 32 or s % 32 for s in sizes):
+        parser.error(f"--sizes: positive multiples of 32 expected, got {args.sizes!r}")
+    for flag, value, least in (("--runs", args.runs, 1), ("--warmup", args.warmup, 0), ("--threads", args.threads, 1),
+                               ("--num-classes", args.num_classes, 1)):
+        if value < least:
+            parser.error(f"{flag} must be >= {least}, got {value}")
 
     from activescrew.detection.detector import OnnxModel
     from activescrew.detection.export import export_onnx
@@ -100,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     bf16_ok = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for name in args.models.split(","):
+        for name in models:
             torch.manual_seed(0)
             ours = build_model(name, args.num_classes).eval()
             fused = fused_for_inference(ours)
@@ -109,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
             if not args.no_reference:
                 ref = reference_model(name, args.num_classes)
                 ref.load_state_dict(ours.state_dict(), strict=True)
-            for size in (int(s) for s in args.sizes.split(",")):
+            for size in sizes:
                 x = torch.rand(1, 3, size, size) * 255
                 x_cl = x.contiguous(memory_format=torch.channels_last)
                 onnx_path = export_onnx(ours, Path(tmp) / f"{name}-{size}.onnx", input_size=(size, size))

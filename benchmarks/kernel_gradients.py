@@ -4,7 +4,8 @@ For each batch (screws-reconcycle, seeded Mosaic/MixUp at 416 px, the shipped mo
 computes the training loss's gradient in fp32 and in three bf16 variants (autocast + channels_last):
 PyTorch's bf16 ops, PyTorch's float32 BatchNorm + SiLU rounded to bf16 once, and our CPU kernels
 (``enable_kernels(True)``). It prints each variant's cosine and norm ratio against fp32, per batch and
-averaged. Needs AVX-512 BF16 for the kernel column.
+averaged. The bf16 variants run in bf16 on any CPU; the kernel column needs AVX-512 BF16 and is left out
+(with a note) where the kernels cannot run.
 
     python benchmarks/kernel_gradients.py [--batches 10] [--threads 1]
 """
@@ -22,25 +23,40 @@ import torch.nn.functional as F
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--batches", type=int, default=10)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--data", default="../shared/data/screws-reconcycle")
-    ap.add_argument("--weights", default="src/activescrew/models/yolox_nano_sim")
+    ap.add_argument("--batches", type=int, default=10, help="mosaic batches of 8 images (default 10)")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    ap.add_argument("--data", default="../shared/data/screws-reconcycle",
+                    help="dataset folder the batches come from (default ../shared/data/screws-reconcycle)")
+    ap.add_argument("--weights", default="src/activescrew/models/yolox_nano_sim",
+                    help="checkpoint the gradients are taken at (default: the shipped model)")
     args = ap.parse_args()
+    if args.batches < 1:
+        ap.error(f"--batches must be >= 1, got {args.batches}")
+    if args.threads < 1:
+        ap.error(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
 
     from activescrew.detection.data import load_dataset
+    from activescrew.detection.data.common import AnnotationError
     from activescrew.detection.data.dataset import TrainDataset, collate
     from activescrew.detection.engine.config import TrainConfig
     from activescrew.detection.engine.trainer import _autocast, build_training, resolve_runtime
     from activescrew.detection.models import network_blocks as nb
-    from activescrew.detection.models.cpu_kernels import enable_kernels
+    from activescrew.detection.models.cpu_kernels import enable_kernels, load_kernels, unavailable_reason
 
+    # bf16 whatever the CPU ("auto" would pick fp32 on a CPU without native bf16, and the bf16 input would
+    # then meet fp32 weights)
     cfg = TrainConfig(model="yolox-nano", batch_size=8, img_size=416, device="cpu", data=args.data,
-                      weights=args.weights)
+                      weights=args.weights, precision="bf16")
     rt = resolve_runtime(cfg)
-    data = load_dataset(cfg.data, None, False, val_fraction=0.1, seed=0)
-    base, _, channel_order = build_training(cfg, len(data.class_names), rt)
+    try:
+        data = load_dataset(cfg.data, None, False, val_fraction=0.1, seed=0)
+        base, _, channel_order = build_training(cfg, len(data.class_names), rt)
+    except (AnnotationError, FileNotFoundError, ValueError) as exc:
+        raise SystemExit(f"kernel_gradients.py: error: {exc}") from None
+    if len(data.train) < 8:
+        raise SystemExit(f"kernel_gradients.py: error: --data {args.data}: {len(data.train)} training images, "
+                         "a batch needs 8")
     ds = TrainDataset(data.train, cfg.img_size, cfg.augment, 0, channel_order)
     ds.set_epoch(0, mosaic=True)
     plain_forward = nb.ConvBNAct.forward
@@ -74,6 +90,11 @@ def main() -> None:
         return torch.cat([p.grad.float().flatten() for p in model.parameters() if p.grad is not None])
 
     modes = ["PyTorch bf16 ops", "float32 BN+SiLU, rounded once", "our kernels"]
+    enable_kernels(True)
+    if load_kernels() is None:  # the column would be PyTorch's ops again under another name
+        print(f"note: no 'our kernels' column: {unavailable_reason()}\n")
+        modes.remove("our kernels")
+    enable_kernels(False)
     cosines: dict[str, list[float]] = {m: [] for m in modes}
     rng = np.random.default_rng(0)
     print("| batch | " + " | ".join(f"{m}: cosine / norm ratio" for m in modes) + " |")

@@ -86,16 +86,44 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", dest="json_out", help="write the rows here")
     args = parser.parse_args(argv)
     if args.table_from:
-        rows = [r for f in args.table_from for r in json.loads(Path(f).read_text())]
+        rows = []
+        for f in args.table_from:
+            try:
+                loaded = json.loads(Path(f).read_text())
+            except (OSError, ValueError) as exc:
+                parser.error(f"--table-from {f}: {exc}")
+            if not isinstance(loaded, list) or not all(
+                isinstance(r, dict) and {"loss", "seed", "mAP50", "mAP75"} <= r.keys() for r in loaded
+            ):
+                parser.error(f"--table-from {f}: not a --json output of this script (a list of rows)")
+            rows.extend(loaded)
         seen_losses = list(dict.fromkeys(r["loss"] for r in rows))
         print(table(rows, sorted({r["seed"] for r in rows}), seen_losses))
         return 0
     if not args.data or not args.val_data:
         parser.error("--data and --val-data are required (or --table-from)")
     losses = [s.strip() for s in args.losses.split(",") if s.strip()]
+    if not losses:
+        parser.error("--losses: no box loss given")
     for loss in losses:
-        parse_loss(loss)
-    seeds = [int(s) for s in args.seeds.split(",")]
+        try:
+            parse_loss(loss)
+        except ValueError as exc:
+            parser.error(str(exc))
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        parser.error(f"--seeds: comma-separated integers expected, got {args.seeds!r}")
+    if not seeds:
+        parser.error("--seeds: no seed given")
+    for flag, value in (("--epochs", args.epochs), ("--batch", args.batch), ("--threads", args.threads)):
+        if value < 1:
+            parser.error(f"{flag} must be >= 1, got {value}")
+    if args.img_size < 32 or args.img_size % 32:
+        parser.error(f"--img-size must be a positive multiple of 32, got {args.img_size}")
+    for flag, folder in (("--data", args.data), ("--val-data", args.val_data)):
+        if not Path(folder).is_dir():
+            parser.error(f"{flag} {folder}: no such folder")
     rows = []
     for seed in seeds:
         for loss in losses:

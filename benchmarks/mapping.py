@@ -83,6 +83,23 @@ def run_pack(
     }
 
 
+def fmt(value: float | None, spec: str) -> str:
+    """``value`` formatted, or "n/a" where ``score_map`` has none (no map screws, no matches, ...)."""
+    return "n/a" if value is None else format(value, spec)
+
+
+def pooled_share(rows: list[dict[str, Any]], key: str, weight: str) -> float | None:
+    """A per-pack share pooled over the packs that have one, weighted by its denominator (None: none has)."""
+    have = [r for r in rows if r[key] is not None and r[weight]]
+    total = sum(r[weight] for r in rows if r[key] is not None)
+    return float(sum(r[key] * r[weight] for r in have) / total) if have and total else None
+
+
+def median_of(rows: list[dict[str, Any]], key: str) -> float | None:
+    values = [r[key] for r in rows if r[key] is not None]
+    return float(np.median(values)) if values else None
+
+
 def package_versions() -> dict[str, str]:
     """Versions of the packages a map depends on in detail (renders, filters, the network's arithmetic)."""
     from contextlib import suppress
@@ -128,11 +145,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--confirm-views", type=int, default=confirm_default, metavar="N",
                         help=f"at most N closer views of sightings too weak for the map ({confirm_default}, the "
                              "map default; 0 = off)")
-    parser.add_argument("--verifier", help="detection-verifier checkpoint for the network's boxes (default: the "
-                                           "shipped one; the truth double's boxes are not checked)")
-    parser.add_argument("--no-verifier", action="store_true", help="map with the network's own classes and scores")
+    verifier_group = parser.add_mutually_exclusive_group()
+    verifier_group.add_argument("--verifier", help="detection-verifier checkpoint for the network's boxes (default: "
+                                                   "the shipped one; the truth double's boxes are not checked)")
+    verifier_group.add_argument("--no-verifier", action="store_true",
+                                help="map with the network's own classes and scores")
     parser.add_argument("--json", dest="json_out", help="write the rows and the summary here")
     args = parser.parse_args(argv)
+    if args.packs < 1:
+        parser.error(f"--packs must be >= 1, got {args.packs}")
+    if args.look_past_views < 0:
+        parser.error(f"--look-past-views must be >= 0, got {args.look_past_views}")
+    if not 0.0 <= args.conf <= 1.0:
+        parser.error(f"--conf must be in [0, 1], got {args.conf}")
     if args.confirm_views < 0:
         parser.error(f"--confirm-views must be >= 0, got {args.confirm_views}")
     if args.threads is not None and args.threads < 1:
@@ -189,19 +214,20 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(
             f"| {r['seed']} | {r['truth_screws']} / {r['in_sight_screws']} / {r['map_screws']} "
-            f"| {r['recall']:.3f} | {r['recall_in_sight']:.3f} | {r['precision']:.3f} "
-            f"| {r['median_position_error_mm']:.2f} | {r['median_axis_error_deg']:.2f} "
+            f"| {fmt(r['recall'], '.3f')} | {fmt(r['recall_in_sight'], '.3f')} | {fmt(r['precision'], '.3f')} "
+            f"| {fmt(r['median_position_error_mm'], '.2f')} | {fmt(r['median_axis_error_deg'], '.2f')} "
             f"| {r['cycle']['unresolved']} | {r['cycle']['per_screw_s']:.2f} |"
         )
     n_truth = sum(r["truth_screws"] for r in rows)
     n_map = sum(r["map_screws"] for r in rows)
     n_sight = sum(r["in_sight_screws"] for r in rows)
-    summary = {
-        "recall": float(np.sum([r["recall"] * r["truth_screws"] for r in rows]) / n_truth),
-        "recall_in_sight": float(np.sum([r["recall_in_sight"] * r["in_sight_screws"] for r in rows]) / n_sight),
-        "precision": float(np.sum([r["precision"] * r["map_screws"] for r in rows]) / n_map),
-        "median_position_error_mm": float(np.median([r["median_position_error_mm"] for r in rows])),
-        "median_axis_error_deg": float(np.median([r["median_axis_error_deg"] for r in rows])),
+    # None where no pack has the figure (an empty map has no precision, one without matches no errors)
+    summary: dict[str, float | None] = {
+        "recall": pooled_share(rows, "recall", "truth_screws"),
+        "recall_in_sight": pooled_share(rows, "recall_in_sight", "in_sight_screws"),
+        "precision": pooled_share(rows, "precision", "map_screws"),
+        "median_position_error_mm": median_of(rows, "median_position_error_mm"),
+        "median_axis_error_deg": median_of(rows, "median_axis_error_deg"),
     }
     print("\n| figure | measured | target | met |")
     print("|---|---|---|---|")
@@ -210,13 +236,13 @@ def main(argv: list[str] | None = None) -> int:
         if key == "recall":
             print(
                 f"| recall over the {n_sight} of {n_truth} screws a reachable view sees >= 30 % of "
-                f"(not the target's definition) | {summary['recall_in_sight']:.3f} | ({target}) | - |"
+                f"(not the target's definition) | {fmt(summary['recall_in_sight'], '.3f')} | ({target}) | - |"
             )
-        met = value >= target if key in ("recall", "precision") else value <= target
-        print(
-            f"| {key} (pooled recall/precision, median of pack medians) | {value:.3f} | {target} | "
-            f"{'yes' if met else 'no'} |"
-        )
+        if value is None:
+            met = "n/a"
+        else:
+            met = "yes" if (value >= target if key in ("recall", "precision") else value <= target) else "no"
+        print(f"| {key} (pooled recall/precision, median of pack medians) | {fmt(value, '.3f')} | {target} | {met} |")
     screws = max(n_map, 1)
     parts: dict[str, float] = {}
     for r in rows:

@@ -97,11 +97,15 @@ def cramer_rao_median_deg(points: np.ndarray, rng: np.random.Generator, samples:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--trials", type=int, default=20, help="patches per cell")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threshold", type=float, default=0.001, help="inlier threshold, m")
+    parser.add_argument("--trials", type=int, default=20, help="patches per cell (20)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed of the patches and fits (0)")
+    parser.add_argument("--threshold", type=float, default=0.001, help="inlier threshold, m (0.001)")
     parser.add_argument("--json", help="write the per-cell results here")
     args = parser.parse_args()
+    if args.trials < 1:
+        parser.error(f"--trials must be >= 1, got {args.trials}")
+    if not args.threshold > 0:
+        parser.error(f"--threshold must be > 0 (metres), got {args.threshold}")
 
     o3d: Any
     try:
@@ -190,15 +194,17 @@ def main() -> None:
     print()
     print(f"worst cell ours/oracle median ratio: {worst['ours_median_deg'] / worst['oracle_median_deg']:.2f} "
           f"(z {worst['z_m']}, window {worst['window_px']}, outliers {worst['outliers']}, tilt {worst['tilt_deg']})")
-    targets = {
+    # None: not measured (open3d is not installed)
+    targets: dict[str, bool | None] = {
         "pooled median <= oracle": bool(np.median(pooled["ours"]) <= np.median(pooled["oracle"])),
         "no cell median > 2x oracle": bool(
             all(r["ours_median_deg"] <= 2 * r["oracle_median_deg"] for r in rows)
         ),
-        "median ms <= open3d": bool(times["open3d"]) and bool(np.median(times["ours"]) <= np.median(times["open3d"])),
+        "median ms <= open3d": bool(np.median(times["ours"]) <= np.median(times["open3d"])) if times["open3d"]
+        else None,
     }
     for name, ok in targets.items():
-        print(f"target {name}: {'met' if ok else 'MISSED'}")
+        print(f"target {name}: {'n/a (open3d not installed)' if ok is None else 'met' if ok else 'MISSED'}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"cells": rows, "targets": targets}, fh, indent=1)

@@ -1,6 +1,6 @@
 """Accuracy of int8 models: float32 ONNX vs ``quantize_onnx`` variants on a held-out split.
 
-For each checkpoint: export to float32 ONNX, quantise with each ``--float-modules`` variant (calibrated on
+The checkpoint is exported to float32 ONNX and quantised with each ``--variants`` entry (calibrated on
 ``--calib-images`` images of the calibration dataset's training split), then COCO mAP on the evaluation
 split and the share of float32 detections the int8 model finds again (``compare_detections``), plus the
 mean network + post-processing time per image (ONNX Runtime, ``--threads``).
@@ -30,12 +30,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calib", required=True, help="dataset whose training split calibrates")
     parser.add_argument("--data", required=True, help="dataset to evaluate on")
     parser.add_argument("--split", choices=["val", "train", "all"], default="val")
-    parser.add_argument("--variants", default="default,default+head,none")
-    parser.add_argument("--calib-images", type=int, default=64)
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--variants", default="default,default+head,none",
+                        help="comma-separated: default, default+head, none (all three)")
+    parser.add_argument("--calib-images", type=int, default=64, help="calibration images (64)")
+    parser.add_argument("--threads", type=int, default=1, help="ONNX Runtime intra-op threads (1)")
     parser.add_argument("--json", help="write the rows here")
     args = parser.parse_args(argv)
+    known = ("default", "default+head", "none")
+    names = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in names if v not in known]
+    if unknown or not names:
+        parser.error(f"--variants: unknown variant(s) {unknown}; choose from {', '.join(known)}")
+    if args.calib_images < 1:
+        parser.error(f"--calib-images must be >= 1, got {args.calib_images}")
+    if args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
 
+    from activescrew.detection.data.common import AnnotationError
     from activescrew.detection.data.dataset import load_dataset, read_rgb, samples_to_coco
     from activescrew.detection.detector import Detector
     from activescrew.detection.evaluate import coco_map, coco_predictions
@@ -49,18 +60,24 @@ def main(argv: list[str] | None = None) -> int:
 
     default = QuantizeConfig().float_modules
     variants = {"default": default, "default+head": (*default, "head"), "none": ()}
-    data = load_dataset(args.data, None, False, seed=0)
-    samples = {"val": data.val, "train": data.train, "all": data.train + data.val}[args.split]
-    gt = samples_to_coco(samples, data.class_names)
-    images = [read_rgb(s.image_path) for s in samples]
-    calib = calibration_images_from_dataset(args.calib, args.calib_images)
+    try:
+        data = load_dataset(args.data, None, False, seed=0)
+        samples = {"val": data.val, "train": data.train, "all": data.train + data.val}[args.split]
+        if not samples:
+            raise ValueError(f"--data {args.data}: no images in its {args.split} split")
+        gt = samples_to_coco(samples, data.class_names)
+        images = [read_rgb(s.image_path) for s in samples]
+        calib = calibration_images_from_dataset(args.calib, args.calib_images)
+    except (AnnotationError, FileNotFoundError, ValueError) as exc:
+        parser.error(str(exc))
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        fp32 = export_onnx(args.weights, Path(tmp) / "fp32.onnx")
+        try:
+            fp32 = export_onnx(args.weights, Path(tmp) / "fp32.onnx")
+        except (FileNotFoundError, ValueError) as exc:
+            parser.error(f"--weights {args.weights}: {exc}")
         files: dict[str, Path] = {"float32": fp32}
-        for name in args.variants.split(","):
-            if name not in variants:
-                raise SystemExit(f"unknown variant {name!r}; choose from {', '.join(variants)}")
+        for name in names:
             t0 = time.perf_counter()
             files[name] = quantize_onnx(fp32, Path(tmp) / f"{name}.onnx", calib,
                                         QuantizeConfig(float_modules=variants[name]))

@@ -94,9 +94,13 @@ def box_errors(views: int) -> np.ndarray:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=30)
-    ap.add_argument("--dataset-images", type=int, default=20)
+    ap.add_argument("--frames", type=int, default=30, help="timed frames per resolution and shadow setting (30)")
+    ap.add_argument("--dataset-images", type=int, default=20, help="images per timed dataset (20)")
     args = ap.parse_args()
+    if args.frames < 1:
+        ap.error(f"--frames must be >= 1, got {args.frames}")
+    if args.dataset_images < 1:
+        ap.error(f"--dataset-images must be >= 1, got {args.dataset_images}")
     print(f"machine: {os.cpu_count()} CPU cores, MUJOCO_GL={os.environ.get('MUJOCO_GL')}, "
           f"load average {os.getloadavg()[0]:.1f}\n")
     print("| frame | shadows | RGB-D + GT frames/s | frames per CPU-second |")

@@ -70,12 +70,20 @@ def interleaved(fns: dict[str, object], iters: int, warmup: int = 2) -> dict[str
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="yolox-nano", choices=sorted(SIZES))
-    ap.add_argument("--batch", type=int, default=8)
-    ap.add_argument("--img-size", type=int, default=416)
-    ap.add_argument("--iters", type=int, default=10)
-    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--batch", type=int, default=8, help="images per step (8)")
+    ap.add_argument("--img-size", type=int, default=416, help="square input side, px, a multiple of 32 (416)")
+    ap.add_argument("--iters", type=int, default=10, help="timed steps per variant, after 2 untimed (10)")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     ap.add_argument("--json", action="store_true", help="print one JSON object only")
     args = ap.parse_args()
+    if args.batch < 1:
+        ap.error(f"--batch must be >= 1, got {args.batch}")
+    if args.img_size < 32 or args.img_size % 32:
+        ap.error(f"--img-size must be a positive multiple of 32, got {args.img_size}")
+    if args.iters < 1:
+        ap.error(f"--iters must be >= 1, got {args.iters}")
+    if args.threads is not None and args.threads < 1:
+        ap.error(f"--threads must be >= 1, got {args.threads}")
     if args.threads:
         torch.set_num_threads(args.threads)
 

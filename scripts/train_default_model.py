@@ -49,11 +49,15 @@ below 0.75).
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
+from activescrew.detection.data.common import AnnotationError
 from activescrew.detection.engine.config import AugmentConfig, TrainConfig
 from activescrew.detection.engine.trainer import train
 
 DATA = {"top": "data/sim-top", "mixed": "data/sim-mixed"}
+STAGE1_BEST = "runs/nano-sim-top/best"
 
 
 def main() -> None:
@@ -61,25 +65,43 @@ def main() -> None:
     parser.add_argument("--stage", choices=["base", "ft640"], default="base",
                         help="base: 480 px from random weights; ft640: fine-tune at 640 px from --init")
     parser.add_argument("--views", choices=sorted(DATA), default="top", help="training views (stage ft640)")
-    parser.add_argument("--init", default="runs/nano-sim-top/best",
-                        help="checkpoint stage ft640 starts from (default: stage 1's best, epoch 36)")
+    parser.add_argument("--init", help=f"checkpoint stage ft640 starts from (default: stage 1's best, epoch 36: "
+                                       f"{STAGE1_BEST})")
     parser.add_argument("--data", help="training folder (default: data/sim-top or data/sim-mixed, by --views)")
-    parser.add_argument("--epochs", type=int, default=24)
+    parser.add_argument("--epochs", type=int, default=24, help="total epochs of the run (24; with --resume: the new "
+                                                               "total)")
     parser.add_argument("--no-aug-epochs", type=int, help="final epochs without augmentation (default 4 base, 6 ft640)")
     parser.add_argument("--out", help="run folder (default runs/nano-sim-top or runs/ft640-VIEWS)")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     parser.add_argument("--stop-after-epoch", type=int, help="end this session after that epoch (resumable)")
     args = parser.parse_args()
     base = args.stage == "base"
     if base and args.views != "top":
         parser.error("stage base trains on top views; use --stage ft640 for --views mixed")
+    if base and args.init:
+        parser.error("--init is for --stage ft640; stage base starts from random weights")
+    if args.epochs < 1:
+        parser.error(f"--epochs must be >= 1, got {args.epochs}")
+    if args.no_aug_epochs is not None and not 0 <= args.no_aug_epochs <= args.epochs:
+        parser.error(f"--no-aug-epochs must be in 0..--epochs ({args.epochs}), got {args.no_aug_epochs}")
+    if args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
+    if args.stop_after_epoch is not None and not 1 <= args.stop_after_epoch <= args.epochs:
+        parser.error(f"--stop-after-epoch must be in 1..--epochs ({args.epochs}), got {args.stop_after_epoch}")
     out = args.out or ("runs/nano-sim-top" if base else f"runs/ft640-{args.views}")
+    data = args.data or DATA[args.views]
+    if not Path(data).is_dir():
+        hint = "" if args.data else " (make it with the `activescrew sim dataset` command in this file's docstring)"
+        parser.error(f"training folder {data} not found{hint}")
+    init = None if base else (args.init or STAGE1_BEST)
+    if args.resume and not (Path(out) / "config.json").is_file():
+        parser.error(f"--resume: {out} is not a run folder (no config.json); --out names the run")
     cfg = TrainConfig(
-        data=args.data or DATA[args.views],
+        data=data,
         val_data="data/sim-val-top",
         model="yolox-nano",
-        weights=None if base else args.init,
+        weights=init,
         out=out,
         epochs=args.epochs,
         batch_size=16,
@@ -91,7 +113,11 @@ def main() -> None:
         threads=args.threads,
         augment=AugmentConfig(mosaic_scale=(0.5, 1.5), enable_mixup=False, mixup_prob=0.0),
     )
-    train(cfg, resume=out if args.resume else None, stop_after_epoch=args.stop_after_epoch)
+    try:
+        train(cfg, resume=out if args.resume else None, stop_after_epoch=args.stop_after_epoch)
+    except (AnnotationError, FileNotFoundError) as exc:  # a missing checkpoint, a bad annotation: no traceback
+        print(f"train_default_model.py: error: {exc}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -130,11 +130,44 @@ def test_no_look_past_view_when_none_is_reachable_or_nothing_is_hidden():
     assert next_look_past_view(s, [SURFACE], views, K, lambda T: True, cfg) is None
 
 
+def test_look_past_views_keep_the_safety_standoff_from_the_surface():
+    cfg = CoverageConfig()
+    s = sample_surfaces([SURFACE], 0.01)
+    views = [capture(0, look_along(UP, np.zeros(3), 0.40))]
+    update_coverage(s, views, cfg)
+    free = next_look_past_view(s, [SURFACE], views, K, lambda T: True, cfg)
+    assert free is not None and free[0][2, 3] < 0.25  # the best view is a steep one, 0.38 m x cos(tilt) up
+    kept = next_look_past_view(s, [SURFACE], views, K, lambda T: True, cfg, min_standoff_m=0.25)
+    assert kept is not None and kept[0][2, 3] >= 0.25  # the surface is z = 0
+    # the default limit (0.15 m) is below every tilt's distance (0.38 m x cos 65 deg = 0.16 m): nothing changes
+    same = next_look_past_view(s, [SURFACE], views, K, lambda T: True, cfg, min_standoff_m=0.15)
+    assert same is not None and np.array_equal(same[0], free[0]) and same[1] == free[1]
+
+
 def test_bad_coverage_config_is_refused():
     with pytest.raises(ValueError, match="spacing_m"):
         CoverageConfig(spacing_m=0.0)
     with pytest.raises(ValueError, match="detected_radius_m"):
         CoverageConfig(detected_radius_m=-0.01)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"max_view_angle_deg": 100.0},
+        {"max_view_angle_deg": -1.0},
+        {"tilts_deg": (25.0, 95.0)},
+        {"tilts_deg": (-10.0,)},
+        {"image_margin": 0.6},
+        {"azimuths": 0},
+        {"min_gain_samples": 0},
+        {"region_m": 0.0},
+        {"region_radius_m": -0.25},
+    ],
+)
+def test_nonsense_angles_counts_and_sizes_are_refused(kwargs):
+    with pytest.raises(ValueError, match="CoverageConfig"):
+        CoverageConfig(**kwargs)
 
 
 def test_predicted_visibility_equals_a_full_z_buffer():

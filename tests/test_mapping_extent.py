@@ -115,3 +115,19 @@ def test_the_simulated_pack_box_holds_every_screw():
     assert np.all(screws.min(0)[:2] - extent.lo_m[:2] < 0.08)
     assert np.all(extent.hi_m[:2] - screws.max(0)[:2] < 0.08)
     assert abs(extent.table_z_m) < 0.003
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"max_table_tilt_deg": 95.0},
+        {"max_table_tilt_deg": -1.0},
+        {"merge_gap_m": -0.04},
+        {"border_px": -1},
+        {"min_depth_m": -0.1},
+        {"min_depth_m": 3.0, "max_depth_m": 0.2},
+    ],
+)
+def test_nonsense_settings_are_refused(kwargs):
+    with pytest.raises(ValueError, match="PackExtentConfig"):
+        PackExtentConfig(**kwargs)

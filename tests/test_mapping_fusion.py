@@ -500,3 +500,27 @@ def test_the_final_map_takes_the_verifiers_class_and_probability_and_drops_what_
     ]
     with pytest.raises(ValueError, match="verified_min_score"):
         FusionConfig(verified_min_score=1.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"aligned_angle_deg": -1.0},
+        {"aligned_angle_deg": 100.0},
+        {"head_class_max_angle_deg": 120.0},
+        {"miss_max_angle_deg": -3.0},
+        {"miss_max_angle_deg": 95.0},
+        {"miss_radius_m": -0.015},
+        {"miss_margin": 0.6},
+        {"miss_margin": -0.05},
+        {"depth_noise_per_m": -0.004},
+        {"sigma_floor_m": -0.0003},
+        {"sigma_floor_m": 0.0, "depth_noise_per_m": 0.0},  # a zero sigma: an infinite weight
+        {"oblique_gain": -3.0},
+        {"truncated_factor": 0.0},
+        {"size_power": -4.0},
+    ],
+)
+def test_nonsense_angles_radii_and_noise_are_refused(kwargs):
+    with pytest.raises(ValueError, match="FusionConfig"):
+        FusionConfig(**kwargs)

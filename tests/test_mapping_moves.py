@@ -4,6 +4,7 @@ which sightings it aligns with."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from activescrew.geometry.transforms import invert, rotation_angle
 from activescrew.hardware.interfaces import CollisionError, MoveResult
@@ -14,7 +15,7 @@ from activescrew.sim import ur10e
 from activescrew.sim.config import default_T_flange_camera
 
 from .active_fakes import FakeArm
-from .test_mapping_fusion import obs
+from .test_mapping_fusion import K, obs
 
 POST_XY = np.array([0.05, 0.05])  # a vertical post the arm must keep 3 cm away from, base frame, m
 
@@ -128,3 +129,44 @@ def test_a_view_rolled_almost_half_a_turn_is_taken_rolled_back_by_half_a_turn() 
     np.testing.assert_allclose(off._least_turn(far), far)
     blocked = PackMapper(None, None, arm, plan, None, reachable=lambda T: bool(np.allclose(T, far)))  # type: ignore[arg-type]
     np.testing.assert_allclose(blocked._least_turn(far), far)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"cluster_angle_deg": -1.0},
+        {"cluster_angle_deg": 200.0},
+        {"attempted_radius_m": -0.015},
+        {"border_px": -2.0},
+        {"box_centre_height": 1.5},
+        {"max_box_aspect": 0.0},
+        {"depth_check_m": -0.01},
+        {"retreat_m": -0.2},
+        # refused only by the unscrewing order, after the whole scan, until this check
+        {"turn_cost_m_per_rad": -0.2},
+    ],
+)
+def test_nonsense_map_settings_are_refused_before_the_arm_moves(kwargs) -> None:
+    with pytest.raises(ValueError, match="MapConfig"):
+        MapConfig(**kwargs)
+
+
+def test_look_past_views_are_chosen_within_the_cells_standoff_limit(monkeypatch) -> None:
+    from activescrew.mapping import scan
+    from activescrew.mapping.fusion import ViewRecord
+    from activescrew.mapping.plan import SurfacePatch
+
+    asked: list[float] = []
+
+    def choose(*args, **kwargs):
+        asked.append(kwargs.get("min_standoff_m", 0.0))
+        return None
+
+    monkeypatch.setattr(scan, "next_look_past_view", choose)
+    limits = SafetyLimits(min_standoff_m=0.25)
+    tile = SurfacePatch("cover", np.zeros(3), np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]), (0.1, 0.1))
+    plan = ScanPlan(viewpoints=[], base_positions=[np.eye(4)], tiles=[tile])
+    mapper = PackMapper(None, None, PostArm(_at(0.0, 0.0), limits), plan, None, limits, reachable=lambda T: True)  # type: ignore[arg-type]
+    mapper.view_records.append(ViewRecord(0, _at(0.0, 0.0), K, np.zeros((120, 160), np.float32), 4))
+    assert mapper._look_past() == 0
+    assert asked == [0.25]

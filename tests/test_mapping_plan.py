@@ -6,6 +6,7 @@ import pytest
 from activescrew.geometry.camera import Intrinsics
 from activescrew.geometry.transforms import invert
 from activescrew.hardware.safety import SafetyLimits
+from activescrew.mapping import plan as plan_module
 from activescrew.mapping.plan import (
     ScanConfig,
     ik_reachability,
@@ -115,3 +116,77 @@ def test_the_straight_path_check_takes_nearby_poses_and_refuses_one_out_of_reach
     beyond = T_here.copy()
     beyond[0, 3] += 1.2  # past the 1.3 m reach on the way
     assert not from_start(beyond)
+
+
+def test_a_pack_out_of_reach_of_where_the_robot_stands_keeps_that_position_as_base_0():
+    # the robot at the origin reaches none of it: index 0 is still where it stands (the run starts there
+    # and asks for a move before the first view), not the first position that takes a view
+    patches = patches_from_box([1.8, -0.2, 0.0], [3.4, 0.2, 0.12], sides=False)
+    plan = plan_scan(patches, K, REACH, ScanConfig(), base_positions="auto")
+    assert plan.viewpoints
+    assert np.allclose(plan.base_positions[0], np.eye(4))
+    assert all(v.base_index >= 1 for v in plan.viewpoints)
+    for v in plan.viewpoints:
+        assert REACH(plan.T_base_camera(v))
+
+
+def test_second_looks_from_a_base_position_the_cover_did_not_use_stay_in_the_plan(monkeypatch):
+    made: list[int] = []
+    second_looks = plan_module._second_looks
+
+    def counted(*args, **kwargs):
+        out = second_looks(*args, **kwargs)
+        made.extend(b for _, _, b, _ in out)
+        return out
+
+    monkeypatch.setattr(plan_module, "_second_looks", counted)
+    patches = patches_from_box([0.4, -1.3, 0.0], [0.8, 1.3, 0.12], sides=False)
+    plan = plan_scan(patches, K, REACH, ScanConfig(second_look_tilt_deg=30.0), base_positions="auto")
+    assert made
+    assert sum(v.kind == "oblique" for v in plan.viewpoints) == len(made)
+    assert np.allclose(plan.base_positions[0], np.eye(4))
+    for v in plan.viewpoints:
+        assert REACH(plan.T_base_camera(v))
+
+
+def test_no_surfaces_make_an_empty_plan_also_with_automatic_base_positions():
+    for bases in (None, "auto"):
+        plan = plan_scan([], K, REACH, base_positions=bases)
+        assert plan.viewpoints == [] and plan.uncovered == []
+        assert len(plan.base_positions) == 1 and np.allclose(plan.base_positions[0], np.eye(4))
+
+
+def test_a_box_with_an_infinite_corner_is_refused():
+    with pytest.raises(ValueError, match="finite"):
+        patches_from_box([0.4, -0.4, 0.0], [np.inf, 0.4, 0.1])
+
+
+@pytest.mark.parametrize(
+    "base_positions",
+    [[], [np.diag([1.0, 1.0, 1.0, 1.0]) + np.eye(4, k=3)], [np.full((4, 4), np.nan)], [np.eye(4), np.eye(3)]],
+)
+def test_given_base_positions_must_be_rigid_and_start_where_the_robot_stands(base_positions):
+    with pytest.raises(ValueError, match="base_positions"):
+        plan_scan(patches_from_box([0.42, -0.4, 0.0], [0.82, 0.4, 0.15], sides=False), K, REACH,
+                  base_positions=base_positions)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"max_view_angle_deg": 120.0},
+        {"max_view_angle_deg": -5.0},
+        {"vertical_below_deg": 100.0},
+        {"side_tilts_deg": (0.0, 95.0)},
+        {"side_azimuths_deg": (0.0, 120.0)},
+        {"rolls_deg": ()},
+        {"base_step_m": -0.8},
+        {"max_base_positions": 0},
+        {"min_camera_height_m": -0.1},
+        {"second_look_tilt_deg": -10.0},
+        {"second_look_min_deg": 200.0},
+    ],
+)
+def test_bad_scan_settings_are_refused(kwargs):
+    with pytest.raises(ValueError, match="ScanConfig"):
+        ScanConfig(**kwargs)

@@ -61,6 +61,18 @@ class CoverageConfig:
                 "CoverageConfig: occlusion_tolerance_m and detected_radius_m must be >= 0, got "
                 f"{self.occlusion_tolerance_m} and {self.detected_radius_m}"
             )
+        if not 0.0 < self.max_view_angle_deg <= 90.0 or not all(0.0 <= a < 90.0 for a in self.tilts_deg):
+            raise ValueError(
+                "CoverageConfig: max_view_angle_deg must be in (0, 90] and tilts_deg each in [0, 90) (deg), got "
+                f"{self.max_view_angle_deg} and {self.tilts_deg}"
+            )
+        if not 0.0 <= self.image_margin < 0.5:
+            raise ValueError(f"CoverageConfig.image_margin must be in [0, 0.5), got {self.image_margin}")
+        if self.azimuths < 1 or self.min_gain_samples < 1 or self.region_m <= 0 or self.region_radius_m <= 0:
+            raise ValueError(
+                "CoverageConfig: azimuths and min_gain_samples must be >= 1 and region_m, region_radius_m > 0 (m), got "
+                f"{self.azimuths}, {self.min_gain_samples}, {self.region_m} and {self.region_radius_m}"
+            )
 
 
 @dataclass
@@ -214,10 +226,11 @@ def predicted_visible(
 
 
 def look_past_candidates(
-    samples: SurfaceSamples, tiles: Sequence[SurfacePatch], cfg: CoverageConfig
+    samples: SurfaceSamples, tiles: Sequence[SurfacePatch], cfg: CoverageConfig, min_standoff_m: float = 0.0
 ) -> list[tuple[FloatArray, list[FloatArray]]]:
     """Per hidden region (``region_m`` squares of a tile): its centre (m) and camera poses
-    (reference frame, roll free) looking at it from the side."""
+    (reference frame, roll free) looking at it from the side, none closer than ``min_standoff_m`` (m) to
+    the tile's plane (``SafetyLimits.min_standoff_m``)."""
     hidden = samples.hidden
     out: list[tuple[FloatArray, list[FloatArray]]] = []
     for i in np.unique(samples.tile[hidden]):
@@ -231,16 +244,21 @@ def look_past_candidates(
             members = idx[region == r]
             if len(members) >= cfg.min_gain_samples:
                 centre = samples.points_m[members].mean(axis=0)
-                out.append((centre, _side_views(t, centre, cfg)))
+                out.append((centre, _side_views(t, centre, cfg, min_standoff_m)))
     return out
 
 
-def _side_views(t: SurfacePatch, centre: FloatArray, cfg: CoverageConfig) -> list[FloatArray]:
-    """Camera poses looking at ``centre`` on tile t from ``cfg.tilts_deg`` off its normal, ``cfg.azimuths`` around."""
+def _side_views(
+    t: SurfacePatch, centre: FloatArray, cfg: CoverageConfig, min_standoff_m: float = 0.0
+) -> list[FloatArray]:
+    """Camera poses looking at ``centre`` on tile t from ``cfg.tilts_deg`` off its normal, ``cfg.azimuths`` around,
+    leaving out the tilts that bring the camera closer than ``min_standoff_m`` (m) to the tile's plane."""
     e1 = np.cross(t.normal, t.x_axis)
     poses = []
     for tilt in cfg.tilts_deg:
         a = math.radians(tilt)
+        if cfg.standoff_m * math.cos(a) < min_standoff_m:
+            continue
         for j in range(cfg.azimuths):
             phi = 2 * math.pi * j / cfg.azimuths
             d = math.cos(a) * t.normal + math.sin(a) * (math.cos(phi) * t.x_axis + math.sin(phi) * e1)
@@ -259,12 +277,14 @@ def next_look_past_view(
     T_ref_base: FloatArray | None = None,
     floor_z_m: float = -math.inf,
     exclude: Sequence[FloatArray] = (),
+    min_standoff_m: float = 0.0,
 ) -> tuple[FloatArray, int] | None:
     """The reachable view (T_ref_camera) that would newly see most hidden samples, and how many; or None.
 
     ``T_ref_base`` is the robot base position taking the view (identity: where the robot stands);
     views lower than ``floor_z_m`` (reference frame, m) and views like one in ``exclude`` (tried
-    already) are not considered.
+    already) are not considered, nor views closer than ``min_standoff_m`` (m; ``SafetyLimits.min_standoff_m``)
+    to the surface they look at.
     """
     hidden = samples.hidden
     if int(hidden.sum()) < cfg.min_gain_samples:
@@ -273,7 +293,7 @@ def next_look_past_view(
     scan_cfg = scan or ScanConfig()
     cloud = occluder_cloud(views, cfg.cloud_voxel_m)
     best: tuple[FloatArray, int] | None = None
-    for centre, poses in look_past_candidates(samples, tiles, cfg):
+    for centre, poses in look_past_candidates(samples, tiles, cfg, min_standoff_m):
         # a view at the standoff sees little beyond the region: score only what lies near it
         near_cloud = cloud[np.linalg.norm(cloud - centre, axis=1) < cfg.region_radius_m]
         near = hidden & (np.linalg.norm(samples.points_m - centre, axis=1) < cfg.region_radius_m)

@@ -46,6 +46,20 @@ class PackExtentConfig:
             raise ValueError("PackExtentConfig: heights, band and threshold must be > 0 and the margin >= 0 (m)")
         if not 0 < self.min_region_fraction < 1 or not 50 < self.top_percentile <= 100:
             raise ValueError("PackExtentConfig: min_region_fraction in (0, 1), top_percentile in (50, 100]")
+        if not 0.0 <= self.max_table_tilt_deg <= 90.0:
+            raise ValueError(
+                f"PackExtentConfig.max_table_tilt_deg must be in [0, 90] deg, got {self.max_table_tilt_deg}"
+            )
+        if self.merge_gap_m < 0 or self.border_px < 0:
+            raise ValueError(
+                f"PackExtentConfig: merge_gap_m (m) and border_px (px) must be >= 0, got {self.merge_gap_m} and "
+                f"{self.border_px}"
+            )
+        if not 0.0 <= self.min_depth_m < self.max_depth_m:
+            raise ValueError(
+                "PackExtentConfig: need 0 <= min_depth_m < max_depth_m (m), got "
+                f"{self.min_depth_m} and {self.max_depth_m}"
+            )
 
 
 @dataclass(frozen=True)

@@ -143,6 +143,25 @@ class FusionConfig:
                 "FusionConfig: miss_exempt_min_views must be >= 0 and miss_exempt_max_angle_deg in (0, 90] deg, got "
                 f"{self.miss_exempt_min_views} and {self.miss_exempt_max_angle_deg}"
             )
+        for name in ("aligned_angle_deg", "head_class_max_angle_deg", "miss_max_angle_deg"):
+            if not 0.0 <= getattr(self, name) <= 90.0:
+                raise ValueError(f"FusionConfig.{name} must be in [0, 90] deg, got {getattr(self, name)}")
+        if self.miss_radius_m < 0 or not 0.0 <= self.miss_margin < 0.5:
+            raise ValueError(
+                "FusionConfig: miss_radius_m must be >= 0 (m) and miss_margin in [0, 0.5), got "
+                f"{self.miss_radius_m} and {self.miss_margin}"
+            )
+        if (
+            not (self.depth_noise_per_m >= 0 and self.sigma_floor_m >= 0)
+            or self.depth_noise_per_m + self.sigma_floor_m <= 0
+            or not (self.oblique_gain >= 0 and self.truncated_factor > 0 and self.size_power >= 0)
+        ):
+            raise ValueError(
+                "FusionConfig: depth_noise_per_m (1/m) and sigma_floor_m (m) must be >= 0 and not both 0, "
+                "oblique_gain and size_power >= 0 and truncated_factor > 0, got "
+                f"{self.depth_noise_per_m}, {self.sigma_floor_m}, {self.oblique_gain}, {self.size_power} and "
+                f"{self.truncated_factor}"
+            )
         for name in ("min_confidence", "scan_min_confidence", "weak_mean_score", "verified_min_score",
                      "miss_exempt_min_score"):  # fmt: skip
             if not 0.0 <= getattr(self, name) < 1.0:

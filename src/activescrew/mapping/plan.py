@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from activescrew.geometry.camera import Intrinsics
 from activescrew.geometry.transforms import (
     angle_between,
+    check_transform,
     invert,
     look_along,
     make_transform,
@@ -55,6 +56,24 @@ class ScanConfig:
             raise ValueError("ScanConfig: standoff_m and tile_m must be positive")
         if not 0 <= self.image_margin < 0.5:
             raise ValueError(f"ScanConfig.image_margin must be in [0, 0.5), got {self.image_margin}")
+        for name in ("max_view_angle_deg", "vertical_below_deg", "second_look_tilt_deg"):
+            if not 0.0 <= getattr(self, name) <= 90.0:
+                raise ValueError(f"ScanConfig.{name} must be in [0, 90] deg, got {getattr(self, name)}")
+        if not all(0.0 <= a <= 90.0 for a in self.side_tilts_deg):
+            raise ValueError(f"ScanConfig.side_tilts_deg must each be in [0, 90] deg, got {self.side_tilts_deg}")
+        if not all(-90.0 < a < 90.0 for a in self.side_azimuths_deg):
+            raise ValueError(
+                f"ScanConfig.side_azimuths_deg must each be in (-90, 90) deg, got {self.side_azimuths_deg}"
+            )
+        if not self.rolls_deg:
+            raise ValueError("ScanConfig.rolls_deg must name at least one camera roll (deg)")
+        if not 0.0 <= self.second_look_min_deg <= 180.0:
+            raise ValueError(f"ScanConfig.second_look_min_deg must be in [0, 180] deg, got {self.second_look_min_deg}")
+        if self.base_step_m <= 0 or self.max_base_positions < 1 or self.min_camera_height_m < 0:
+            raise ValueError(
+                "ScanConfig: base_step_m must be > 0 (m), max_base_positions >= 1 and min_camera_height_m >= 0 (m), "
+                f"got {self.base_step_m}, {self.max_base_positions} and {self.min_camera_height_m}"
+            )
 
 
 @dataclass(frozen=True)
@@ -111,6 +130,8 @@ def patches_from_pack(pack: Any) -> list[SurfacePatch]:
 def patches_from_box(lo_m: ArrayLike, hi_m: ArrayLike, sides: bool = True) -> list[SurfacePatch]:
     """Top face (and the four sides) of an axis-aligned pack bounding box in the base frame (m)."""
     lo, hi = np.asarray(lo_m, dtype=float).reshape(3), np.asarray(hi_m, dtype=float).reshape(3)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError(f"pack box: min {lo.tolist()} and max {hi.tolist()} must be finite numbers (m)")
     if not np.all(hi > lo):
         raise ValueError(f"pack box: max {hi.tolist()} must exceed min {lo.tolist()} on every axis (m)")
     c, h = (lo + hi) / 2, (hi - lo) / 2
@@ -382,8 +403,10 @@ def auto_base_positions(tiles: list[SurfacePatch], cfg: ScanConfig) -> list[Floa
     """T_ref_base of base positions along the pack's long horizontal axis (index 0 = identity).
 
     Offsets 0, +-step, +-2 step, ... on the robot's side, then the same mirrored to the far side of
-    the pack (turned by pi about z), until ``max_base_positions``.
+    the pack (turned by pi about z), until ``max_base_positions``. Without tiles only the robot's own.
     """
+    if not tiles:
+        return [np.eye(4)]
     pts = np.vstack([t.centre_m for t in tiles])
     spread = pts.max(0) - pts.min(0)
     long_i = int(np.argmax(spread[:2]))
@@ -413,7 +436,8 @@ def plan_scan(
     """Viewpoints covering every tile of ``patches``, each reachable from one base position.
 
     ``reachable(T_base_camera)`` decides reachability in a base position's own frame. With
-    ``base_positions=None`` only the robot's current position is used; ``"auto"`` proposes
+    ``base_positions=None`` only the robot's current position is used; a list gives T_ref_base of each
+    position (rigid, the first the identity: where the robot stands); ``"auto"`` proposes
     positions along the pack's long axis (``ScanConfig.base_step_m``) and uses only the ones needed.
     ``from_start`` (same frame; ``straight_path_reachability``) also has to hold for the low side views,
     which the run takes by a straight move from the start pose.
@@ -427,12 +451,15 @@ def plan_scan(
                 f"got {base_positions!r}"
             )
         bases = auto_base_positions(tiles, cfg)
+    elif base_positions is not None:
+        bases = [check_transform(T, f"plan_scan: base_positions[{i}]") for i, T in enumerate(base_positions)]
+        if not bases or not np.allclose(bases[0], np.eye(4), atol=1e-9):
+            raise ValueError(
+                "plan_scan: base_positions must start with the robot's present position, the identity (the "
+                "reference frame is that of base position 0)"
+            )
     else:
-        bases = (
-            [np.asarray(T, dtype=float) for T in base_positions]
-            if base_positions is not None
-            else [np.eye(4)]
-        )
+        bases = [np.eye(4)]
     # (pose, kind, base, covered tile indices) for every reachable candidate
     options: list[tuple[FloatArray, str, int, set[int]]] = []
     floor_z = lowest_z_m(tiles)
@@ -479,9 +506,13 @@ def plan_scan(
             used_bases.append(best[2])
     if cfg.second_look_tilt_deg > 0:
         chosen += _second_looks(tiles, intrinsics, reachable, cfg, bases, chosen, floor_z)
-    # renumber the used bases (0 stays 0 when used) and order the views: base by base, nearest next
-    if 0 in used_bases:
-        used_bases.remove(0)
+        # a second look may need a base position the cover did not use: its views are the plan's too
+        used_bases += [b for b in dict.fromkeys(c[2] for c in chosen) if b not in used_bases]
+    # renumber the used bases and order the views: base by base, nearest next. Base 0 stays 0 also when
+    # it takes no view: index 0 is where the robot stands (the run starts there and asks for a move)
+    if used_bases:
+        if 0 in used_bases:
+            used_bases.remove(0)
         used_bases.insert(0, 0)
     new_index = {b: i for i, b in enumerate(used_bases)}
     viewpoints: list[Viewpoint] = []

@@ -123,6 +123,20 @@ class MapConfig:
             )
         if self.occluded_head_height_m <= 0:
             raise ValueError(f"MapConfig: occluded_head_height_m must be > 0, got {self.occluded_head_height_m}")
+        if not 0.0 <= self.cluster_angle_deg <= 90.0:
+            raise ValueError(f"MapConfig.cluster_angle_deg must be in [0, 90] deg, got {self.cluster_angle_deg}")
+        if not 0.0 <= self.box_centre_height <= 1.0:
+            raise ValueError(f"MapConfig.box_centre_height must be in [0, 1], got {self.box_centre_height}")
+        if (
+            not self.attempted_radius_m >= 0 or not self.border_px >= 0 or not self.retreat_m >= 0
+            or not self.turn_cost_m_per_rad >= 0 or not self.depth_check_m > 0 or not self.max_box_aspect > 0
+        ):
+            raise ValueError(
+                "MapConfig: attempted_radius_m (m), border_px (px), retreat_m (m) and turn_cost_m_per_rad (m/rad) "
+                "must be >= 0 and depth_check_m (m), max_box_aspect > 0, got "
+                f"{self.attempted_radius_m}, {self.border_px}, {self.retreat_m}, {self.turn_cost_m_per_rad}, "
+                f"{self.depth_check_m} and {self.max_box_aspect}"
+            )
 
 
 def oblique_top_centre(fit: Any, box: Any, intrinsics: Any, centre_height: float) -> FloatArray:
@@ -401,7 +415,7 @@ class PackMapper:
             t0 = time.perf_counter()
             choice = next_look_past_view(
                 samples, self.plan.tiles, self.view_records, intrinsics, self.reachable, cfg.coverage,
-                cfg.scan, self.T_ref_base, floor_z, exclude=tried,
+                cfg.scan, self.T_ref_base, floor_z, exclude=tried, min_standoff_m=self.limits.min_standoff_m,
             )
             self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
             if choice is None:
