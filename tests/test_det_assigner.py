@@ -149,3 +149,33 @@ def test_matches_reference_yolox_assignment() -> None:
     assert torch.equal(ours.fg_mask[0], fg_ref)
     assert torch.equal(ours.matched_gt[0][fg_ref], inds_ref)
     assert torch.allclose(ours.matched_iou[0][fg_ref], ious_ref, atol=1e-5)
+
+
+# the reference's assignment disables CUDA autocast with torch.cuda.amp.autocast, which torch deprecates
+@pytest.mark.filterwarnings("ignore:`torch.cuda.amp.autocast:FutureWarning")
+@pytest.mark.parametrize("seed", range(24))
+def test_matches_reference_on_edge_cases(seed: int) -> None:
+    # 1x1 to 5x5 grids, up to 24 gts (more than candidates), every third case with all gts identical (ties)
+    head_mod = pytest.importorskip("yolox.models.yolo_head")
+    head = head_mod.YoloxHead(num_classes=3, width=0.25, depthwise=True)
+    gen = torch.Generator().manual_seed(seed)
+    n = 1 + seed % 5
+    g, s = grid(n, 16.0)
+    A, W = n * n, n * 16.0
+    boxes = torch.rand(1, A, 4, generator=gen) * W + torch.tensor([0.0, 0.0, 1.0, 1.0])
+    obj, cls = torch.randn(1, A, generator=gen), torch.randn(1, A, 3, generator=gen)
+    G = int(torch.randint(1, 25, (1,), generator=gen))
+    xy, wh = torch.rand(G, 2, generator=gen) * W, torch.rand(G, 2, generator=gen) * W / 2 + 2
+    if seed % 3 == 0:
+        xy[:], wh[:] = xy[0], wh[0]
+    gts, labels = torch.cat([xy, xy + wh], 1), torch.randint(0, 3, (G,), generator=gen)
+    cxcywh = torch.cat([(gts[:, :2] + gts[:, 2:]) / 2, wh], 1)
+    _, fg_ref, ious_ref, inds_ref, _ = head.get_assignments(
+        0, G, cxcywh, labels.float(), boxes[0], s[None], g[None, :, 0], g[None, :, 1], cls, obj.unsqueeze(-1)
+    )
+    gb, gl, gv = pad_targets([{"boxes": gts, "labels": labels}], torch.device("cpu"))
+    asg = SimOTAAssigner(center_radius=1.5, use_box_prior=False, outside_cost=1e6)
+    ours = asg(boxes, obj, cls, g, s, gb, gl, gv, 3)
+    assert torch.equal(ours.fg_mask[0], fg_ref)
+    assert torch.equal(ours.matched_gt[0][fg_ref], inds_ref)
+    assert torch.allclose(ours.matched_iou[0][fg_ref], ious_ref, atol=1e-5)

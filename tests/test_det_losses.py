@@ -6,6 +6,8 @@ import math
 
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from activescrew.detection.losses import POLE_SHIFT_PX, YOLOXLoss, box_loss, logpolar_iou
 from activescrew.detection.types import HeadOutputs
@@ -183,3 +185,65 @@ def test_yolox_loss_under_bf16_autocast_is_float32() -> None:
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = YOLOXLoss(2)(head, targets)
     assert out["total_loss"].dtype == torch.float32
+
+
+def test_ciou_zero_height_boxes_finite_and_other_pairs_unchanged() -> None:
+    from torchvision.ops import complete_box_iou_loss
+
+    # zero-height pred (NaN gradient in torchvision), zero-size pred and gt (NaN value), then an ordinary pair
+    pred = t((10, 10, 30, 10), (10, 10, 10, 10), (10, 10, 10, 10), (12, 8, 40, 44)).requires_grad_(True)
+    gt = t((5, 5, 20, 20), (5, 5, 20, 20), (10, 10, 10, 10), (10, 10, 38, 40))
+    loss = box_loss(pred, gt, "ciou")
+    assert torch.isfinite(loss).all()
+    assert loss[2].item() == pytest.approx(1.0, abs=1e-6)  # identical points: IoU 0, no distance, no aspect
+    loss.sum().backward()
+    assert pred.grad is not None and torch.isfinite(pred.grad).all()
+    ordinary = pred.detach()[3:].clone().requires_grad_(True)
+    ref = complete_box_iou_loss(ordinary, gt[3:], reduction="none", eps=1e-7)
+    ref.sum().backward()
+    assert torch.equal(loss[3:].detach(), ref.detach())  # bit-identical to torchvision off the edge case
+    assert ordinary.grad is not None and torch.equal(pred.grad[3:], ordinary.grad)
+
+
+@pytest.mark.parametrize("radial", ["log", "linear"])
+def test_logpolar_huge_coordinates_finite(radial: str) -> None:
+    # x^2 + y^2 of a point beyond ~1.3e19 px overflows float32; CIoU stays finite there, so must LogPolar.
+    pred = t((1e19, 1e19, 2e19, 2e19)).requires_grad_(True)
+    gt = t((1e19, 1e19, 2e19, 3e19))
+    loss = box_loss(pred, gt, "logpolar", radial)  # type: ignore[arg-type]
+    assert torch.isfinite(loss).all() and torch.isfinite(box_loss(pred, gt, "ciou")).all()
+    loss.sum().backward()
+    assert pred.grad is not None and torch.isfinite(pred.grad).all()
+
+
+def test_to_polar_radius_is_the_plain_formula_for_ordinary_points() -> None:
+    from activescrew.detection.losses import to_polar
+
+    pts = (torch.rand(1000, 2, generator=torch.Generator().manual_seed(0)) * 5000 - 100).requires_grad_(True)
+    rho = to_polar(pts, "linear")[:, 0]
+    p = pts.detach().clamp(min=0.0) + POLE_SHIFT_PX
+    assert torch.equal(rho.detach(), torch.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2))
+
+
+_coord = st.floats(-50, 5000, allow_nan=False, width=32)
+_size = st.floats(0, 3000, allow_nan=False, width=32)
+_box = st.tuples(_coord, _coord, _size, _size).map(lambda b: (b[0], b[1], b[0] + b[2], b[1] + b[3]))
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(_box, _box), min_size=1, max_size=6),
+       st.sampled_from(["iou", "giou", "diou", "ciou", "logpolar-log", "logpolar-linear"]),
+       st.sampled_from([torch.float32, torch.bfloat16]))
+def test_losses_finite_with_finite_gradients_for_valid_boxes(pairs: list, kind: str, dtype: torch.dtype) -> None:
+    # valid boxes (x2 >= x1, y2 >= y1), zero-size ones included, partly left of/above the image included
+    pred = torch.tensor([a for a, _ in pairs]).to(dtype).requires_grad_(True)
+    gt = torch.tensor([b for _, b in pairs]).to(dtype)
+    name, _, radial = kind.partition("-")
+    loss = box_loss(pred, gt, name, radial or "log")  # type: ignore[arg-type]
+    assert loss.dtype == torch.float32 and loss.shape == (len(pairs),)
+    assert torch.isfinite(loss).all()
+    assert (loss >= -1e-5).all()  # every metric here is at most 1 (IoU), so 1 - metric >= 0
+    if name == "iou":
+        assert (loss <= 1 + 1e-6).all()
+    loss.sum().backward()
+    assert pred.grad is not None and torch.isfinite(pred.grad).all()

@@ -64,6 +64,22 @@ def test_a_pack_wider_than_the_reach_gets_several_base_positions():
         assert REACH(invert(plan.base_positions[v.base_index]) @ v.T_ref_camera)
         assert np.allclose(plan.T_base_camera(v), invert(plan.base_positions[v.base_index]) @ v.T_ref_camera)
     assert f"{len(plan.base_positions)} base positions" in plan.message
+    # a far-side position stands turned by 180 deg, and the plan says so beside its position
+    doc = plan.to_json()
+    assert doc["base_headings_deg"][0] == 0.0
+    for T, heading in zip(plan.base_positions, doc["base_headings_deg"], strict=True):
+        facing = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
+        assert heading == pytest.approx(facing, abs=0.01) and abs(heading) in (0.0, 180.0)
+
+
+def test_the_operator_is_told_to_turn_the_base_for_a_far_side_position(monkeypatch, capsys):
+    from activescrew.geometry.transforms import make_transform
+    from activescrew.mapping.commands import _ask_operator
+
+    far = make_transform(np.array([[-1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]]), [1.6, 0.9, 0.0])
+    monkeypatch.setattr("builtins.input", lambda prompt: "yes")
+    assert _ask_operator(2, far)
+    assert "move the robot base to (1.6, 0.9, 0.0) m, turned 180 deg about the vertical" in capsys.readouterr().out
 
 
 def test_bad_box_is_refused():

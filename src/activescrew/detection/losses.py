@@ -48,7 +48,10 @@ def to_polar(points_xy: Tensor, radial: Radial = "log") -> Tensor:
     ``POLE_SHIFT_PX`` for how the origin itself is handled.
     """
     p = points_xy.clamp(min=0.0) + POLE_SHIFT_PX
-    r = torch.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2)
+    r2 = p[..., 0] ** 2 + p[..., 1] ** 2
+    # x^2 + y^2 overflows float32 beyond ~1.3e19 px (a diverging box); hypot does not. Only those points
+    # take hypot, so every other value and gradient stays bit-identical to the plain formula.
+    r = torch.where(torch.isfinite(r2), torch.sqrt(r2), torch.hypot(p[..., 0], p[..., 1]))
     rho = torch.log(r) if radial == "log" else r
     theta = torch.atan2(p[..., 1], p[..., 0])
     return torch.stack([rho, theta], dim=-1)
@@ -105,7 +108,16 @@ def box_loss(pred_xyxy: Tensor, target_xyxy: Tensor, kind: str = "logpolar", rad
     if kind == "diou":
         return distance_box_iou_loss(pred, target, reduction="none", eps=EPS)
     if kind == "ciou":
-        return complete_box_iou_loss(pred, target, reduction="none", eps=EPS)
+        # torchvision divides by the heights without an epsilon: a zero-height box gives a NaN gradient
+        # (and a NaN loss if it is also zero-width). Those pairs take the same formula with EPS added to
+        # the heights (`_aspect_term`); torchvision sees a stand-in for them, so all others are unchanged.
+        flat = ((pred[:, 3] - pred[:, 1]) == 0) | ((target[:, 3] - target[:, 1]) == 0)
+        unit = pred.new_tensor([0.0, 0.0, 1.0, 1.0])
+        tv = complete_box_iou_loss(torch.where(flat[:, None], unit, pred), torch.where(flat[:, None], unit, target),
+                                   reduction="none", eps=EPS)
+        guarded = distance_box_iou_loss(pred, target, reduction="none", eps=EPS) + _aspect_term(
+            pred, target, elementwise_iou(pred, target))
+        return torch.where(flat, guarded, tv)
     if kind == "logpolar":
         if radial not in ("log", "linear"):
             raise ValueError(f"radial must be 'log' or 'linear', got {radial!r}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -10,9 +11,17 @@ import numpy as np
 
 
 def _smooth(values: Sequence[float], weight: float = 0.6) -> list[float]:
-    """Exponential smoothing (TensorBoard-style) for the "smooth" curves of Fig. 19."""
-    out, last = [], None
+    """Exponential smoothing (TensorBoard-style) for the "smooth" curves of Fig. 19.
+
+    A NaN or infinite value (a diverged epoch) is a gap in the smooth curve too; it does not enter the
+    running mean, which would otherwise stay NaN/inf for every later epoch.
+    """
+    out: list[float] = []
+    last: float | None = None
     for v in values:
+        if not math.isfinite(v):
+            out.append(math.nan)
+            continue
         last = v if last is None else weight * last + (1 - weight) * v
         out.append(last)
     return out

@@ -36,6 +36,8 @@ def letterbox(
     if channel_order not in ("rgb", "bgr"):
         raise ValueError(f"channel_order must be 'rgb' or 'bgr', got {channel_order!r}")
     in_h, in_w = int(input_size[0]), int(input_size[1])
+    if in_h < 1 or in_w < 1:  # would return an empty canvas (numpy broadcasts the 1-px resize into it)
+        raise ValueError(f"input_size must be (height, width) >= 1 px, got {tuple(input_size)}")
     h, w = rgb.shape[:2]
     if h == 0 or w == 0:
         raise ValueError(f"image is empty: shape {rgb.shape}")
@@ -112,6 +114,8 @@ def postprocess(
         raise ValueError(f"outputs must be [B, A, 5 + num_classes], got shape {tuple(outputs.shape)}")
     if not 0.0 <= nms_iou <= 1.0:
         raise ValueError(f"nms_iou must be in [0, 1], got {nms_iou}")
+    if max_detections < 0:  # a negative slice bound would silently drop the lowest-scoring detections
+        raise ValueError(f"max_detections must be >= 0, got {max_detections}")
     outputs = outputs.float()
     boxes_all = torchvision.ops.box_convert(outputs[..., :4], "cxcywh", "xyxy")
     cls_score, cls_label = outputs[..., 5:].max(dim=-1)

@@ -280,8 +280,12 @@ def _parse_box(text: str | None) -> tuple[list[float], list[float]]:
 
 def _ask_operator(index: int, T_ref_base: Any) -> bool:
     """Mobile base: the operator moves the cart; the map assumes it stands where the plan says."""
+    from activescrew.mapping.plan import base_heading_deg
+
     x, y, z = (round(float(v), 3) for v in T_ref_base[:3, 3])
-    print(f"base position {index}: move the robot base to ({x}, {y}, {z}) m in the frame of base position 0")
+    heading = base_heading_deg(T_ref_base)
+    print(f"base position {index}: move the robot base to ({x}, {y}, {z}) m, turned {heading:.0f} deg about the "
+          "vertical, in the frame of base position 0")
     return input("type 'yes' when it stands there (anything else skips its views): ").strip().lower() == "yes"
 
 

@@ -110,6 +110,13 @@ class SurfacePatch:
         return out
 
 
+def base_heading_deg(T_ref_base: ArrayLike) -> float:
+    """The turn of a robot base position about the vertical, deg in (-180, 180], in the frame of base
+    position 0 (0 for base position 0 itself; 180 for the far-side positions)."""
+    R = np.asarray(T_ref_base, dtype=float)[:3, :3]
+    return float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
+
+
 def patches_from_pack(pack: Any) -> list[SurfacePatch]:
     """The screw-bearing surfaces of a simulated pack (``activescrew.sim.pack.PackScene.surfaces``)."""
     out = []
@@ -183,6 +190,8 @@ class ScanPlan:
                 for v in self.viewpoints
             ],
             "base_positions_m": [np.round(T[:3, 3], 4).tolist() for T in self.base_positions],
+            # far-side positions stand turned by 180 deg: the cart's heading is part of where it stands
+            "base_headings_deg": [round(base_heading_deg(T), 2) for T in self.base_positions],
             "tiles": len(self.tiles),
             "uncovered": list(self.uncovered),
             "message": self.message,
