@@ -333,3 +333,96 @@ def test_torchvision_imports_after_a_rendered_frame():
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "imported" in run.stdout
+
+
+@pytest.mark.parametrize(
+    ("make", "field"),
+    [
+        (lambda: DepthNoiseConfig(depth_unit_m=0.0), "depth_unit_m"),  # used to give NaN depth
+        (lambda: DepthNoiseConfig(focal_px=0.0), "focal_px"),  # used to divide by zero
+        (lambda: DepthNoiseConfig(baseline_m=-0.05), "baseline_m"),
+        (lambda: DepthNoiseConfig(subpixel=float("nan")), "subpixel"),
+        (lambda: DepthNoiseConfig(min_range_m=5.0), "min_range_m"),
+        (lambda: DepthNoiseConfig(random_drop_prob=1.5), "random_drop_prob"),
+        (lambda: ColourConfig(exposure_range=(1.2, 0.8)), "exposure_range"),
+        (lambda: ColourConfig(blur_sigma_px=(-1.0, 0.5)), "blur_sigma_px"),
+        (lambda: ColourConfig(read_noise=-2.0), "read_noise"),
+        (lambda: RenderConfig(shadow_size=0), "shadow_size"),
+        (lambda: RenderConfig(antialias_samples=-1), "antialias_samples"),
+        (lambda: SimConfig(collision_margin_m=float("nan")), "collision_margin_m"),  # used to disable collisions
+        (lambda: SimConfig(T_flange_camera=2.0 * np.eye(4)), "T_flange_camera"),
+        (lambda: SimConfig(pack_centre_m=(float("nan"), 0.0)), "pack_centre_m"),
+        (lambda: TexturedPlane(np.zeros((8, 8, 3), np.uint8), (0.0, 0.1), np.eye(4)), "size_m"),  # 0 = infinite
+        (lambda: TexturedPlane(np.zeros((0, 8, 3), np.uint8), (0.1, 0.1), np.eye(4)), "image_rgb"),
+        (lambda: TexturedPlane(np.full((8, 8, 3), 0.5), (0.1, 0.1), np.eye(4)), "image_rgb"),  # floats: black
+        (lambda: TexturedPlane(np.zeros((8, 8, 3), np.uint8), (0.1, 0.1), np.full((4, 4), np.nan)), "T_base_plane"),
+    ],
+)
+def test_bad_config_values_are_refused_by_name(make: object, field: str) -> None:
+    with pytest.raises(ValueError, match=field):
+        make()  # type: ignore[operator]
+
+
+def test_default_configs_are_accepted() -> None:
+    DepthNoiseConfig()
+    ColourConfig()
+    RenderConfig(shadows=True, antialias_samples=4)
+    SimConfig()
+    TexturedPlane(np.zeros((8, 8), np.uint8), (0.1, 0.1), np.eye(4))
+
+
+def test_sensor_models_refuse_empty_or_mismatched_images() -> None:
+    from activescrew.sim.noise import apply_colour_model, apply_depth_noise
+
+    rng = np.random.default_rng(0)
+    for shape in ((0, 0), (0, 4), (4, 0)):
+        with pytest.raises(ValueError, match="depth"):
+            apply_depth_noise(np.zeros(shape, np.float32), np.zeros(shape, np.uint8), np.zeros(shape, bool),
+                              DepthNoiseConfig(), rng)
+        with pytest.raises(ValueError, match="HxWx3"):
+            apply_colour_model(np.zeros((*shape, 3), np.uint8), ColourConfig(), rng)
+    with pytest.raises(ValueError, match="luma"):
+        apply_depth_noise(np.zeros((4, 4), np.float32), np.zeros((4, 5), np.uint8), np.zeros((4, 4), bool),
+                          DepthNoiseConfig(), rng)
+
+
+@pytest.mark.parametrize("seed", [-1, 2.5, "x", None])
+def test_bad_seed_is_refused_by_name(seed: object) -> None:
+    with pytest.raises(ValueError, match="seed"):
+        SimCell(seed, SMALL)  # type: ignore[arg-type]
+
+
+def test_a_renderer_that_fails_to_start_frees_its_gl_context() -> None:
+    from types import SimpleNamespace
+
+    from activescrew.sim.cell import _Renderer
+
+    freed: list[str] = []
+
+    class Ctx:
+        def make_current(self) -> None:
+            pass
+
+        def free(self) -> None:
+            freed.append("ctx")
+
+    def no_context(*_: object) -> None:
+        raise RuntimeError("no framebuffer")
+
+    mj = SimpleNamespace(GLContext=lambda w, h: Ctx(), MjrContext=no_context,
+                         mjtFontScale=SimpleNamespace(mjFONTSCALE_100=100))
+    with pytest.raises(RuntimeError, match="framebuffer"):
+        _Renderer(mj, object(), 32, 24, False)
+    assert freed == ["ctx"]
+
+
+def test_arm_refuses_non_rigid_targets_and_bad_joints_as_the_interface_says(cell: SimCell) -> None:
+    q0 = cell.arm.joint_positions()
+    bad = cell.arm.tcp_pose()
+    bad[0, 3] = np.nan
+    with pytest.raises(UnsafeMotion, match="NaN"):  # as the UR adapter; the loop catches UnsafeMotion
+        cell.arm.move_to(bad)
+    for q in ([np.nan, 0, 0, 0, 0, 0], [7.0, 0, 0, 0, 0, 0], [0.0, 1.0]):
+        with pytest.raises(ValueError, match="set_joints"):
+            cell.arm.set_joints(np.array(q))
+    np.testing.assert_array_equal(cell.arm.joint_positions(), q0)

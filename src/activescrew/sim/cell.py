@@ -132,7 +132,7 @@ class SimArm(Arm):
         self._substep_limits = replace(
             cell.config.limits, max_step_translation_m=MOVEL_SUBSTEP_M, max_step_rotation_rad=MOVEL_SUBSTEP_RAD
         )
-        self._q = np.array(q0, dtype=float)
+        self._q = _checked_joints(q0, "SimArm q0")
         self._path_checked_for: FloatArray | None = None  # target whose whole path has IK solutions
         self._connected = True
         self.stopped = False
@@ -160,7 +160,10 @@ class SimArm(Arm):
         the step or anywhere on the straight path to the target) or CollisionError (the joint path
         would bring the arm or camera into the pack or table).
         """
-        target = check_transform(T_base_tcp, "T_base_tcp")
+        try:
+            target = check_transform(T_base_tcp, "T_base_tcp")
+        except ValueError as exc:  # as the UR adapter: a pose that is no rigid transform is an unsafe command
+            raise UnsafeMotion(str(exc)) from None
         limits = self._cell.config.limits
         command = limits.limit_step(self.tcp_pose(), target)
         if self._path_checked_for is None or not np.array_equal(target, self._path_checked_for):
@@ -205,7 +208,7 @@ class SimArm(Arm):
 
     def set_joints(self, q: FloatArray) -> None:
         """Place the arm at joint angles q (rad) without a motion (a simulation reset)."""
-        self._q = np.array(q, dtype=float).reshape(6)
+        self._q = _checked_joints(q, "set_joints")
         self._path_checked_for = None
 
 
@@ -240,6 +243,14 @@ class _Renderer:
         self.model = model
         self.width, self.height = width, height
         self.ctx = mj.GLContext(width, height)
+        self.con: Any = None
+        try:
+            self._setup(mj, model, width, height, shadows)
+        except BaseException:
+            self.close()  # a half-made renderer must not keep its GL context
+            raise
+
+    def _setup(self, mj: Any, model: Any, width: int, height: int, shadows: bool) -> None:
         self.ctx.make_current()
         self.con = mj.MjrContext(model, mj.mjtFontScale.mjFONTSCALE_100)
         mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
@@ -298,8 +309,11 @@ class _Renderer:
         return rgb, depth.astype(np.float32), geom
 
     def close(self) -> None:
-        self.con.free()
-        self.ctx.free()
+        try:
+            if self.con is not None:
+                self.con.free()
+        finally:
+            self.ctx.free()
 
 
 class SimCell:
@@ -311,7 +325,7 @@ class SimCell:
 
     def __init__(self, seed: int, config: SimConfig | None = None,
                  extra_planes: tuple[TexturedPlane, ...] | list[TexturedPlane] = ()) -> None:
-        self.seed = int(seed)
+        self.seed = _checked_seed(seed)
         self.config = config or SimConfig()
         if extra_planes:
             self.config = replace(self.config, extra_planes=tuple(self.config.extra_planes) + tuple(extra_planes))
@@ -766,6 +780,31 @@ class SimCell:
             self.teleport_camera(T)
             return T
         raise UnreachablePose(f"reset_view: no usable {kind} view found")
+
+
+def _checked_seed(seed: object) -> int:
+    """``seed`` as an int, or ValueError unless it is a non-negative integer (numpy's seeds are)."""
+    try:
+        value = int(seed)  # type: ignore[call-overload]
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"SimCell: seed must be a non-negative integer, got {seed!r}") from None
+    if value < 0 or (isinstance(seed, float | np.floating) and value != seed):
+        raise ValueError(f"SimCell: seed must be a non-negative integer, got {seed!r}")
+    return value
+
+
+def _checked_joints(q: object, what: str) -> FloatArray:
+    """6 finite joint angles (rad) within the UR10e's joint limits, or ValueError naming ``what``."""
+    try:
+        arr = np.array(q, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: joints must be 6 numbers (rad), got {q!r}") from None
+    if arr.shape != (6,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what}: joints must be 6 finite angles (rad), got {q!r}")
+    if np.any(np.abs(arr) > ur10e.JOINT_LIMIT_RAD + 1e-9):
+        raise ValueError(f"{what}: joints {np.round(arr, 4).tolist()} rad leave the UR10e's joint limits "
+                         f"(+-{ur10e.JOINT_LIMIT_RAD:.4f} rad)")
+    return arr
 
 
 def _rot_z(a: float) -> FloatArray:

@@ -4,13 +4,40 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from activescrew.geometry.camera import Intrinsics
-from activescrew.geometry.transforms import make_transform
+from activescrew.geometry.transforms import check_transform, make_transform
 from activescrew.hardware.safety import MAX_JOINT_JUMP_RAD, SafetyLimits
+
+
+def _number(owner: str, name: str, value: object, lo: float = -math.inf, hi: float = math.inf,
+            lo_open: bool = False, allow_inf: bool = False) -> float:
+    """``value`` as a float, or ValueError naming ``owner.name`` unless it is a real number in the range."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{owner}.{name} must be a number, got {value!r}")
+    v = float(value)
+    bad = math.isnan(v) or (math.isinf(v) and not allow_inf) or v < lo or v > hi or (lo_open and v == lo)
+    if bad:
+        lo_txt = "(" if lo_open else "["
+        raise ValueError(f"{owner}.{name} must be {'a' if allow_inf else 'a finite'} number in {lo_txt}{lo}, {hi}], "
+                         f"got {value!r}")
+    return v
+
+
+def _range(owner: str, name: str, value: Any, lo: float, lo_open: bool = False) -> None:
+    """A (low, high) pair of finite numbers with lo <= low <= high."""
+    try:
+        low, high = tuple(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{owner}.{name} must be a (low, high) pair, got {value!r}") from None
+    a = _number(owner, f"{name}[0]", low, lo, lo_open=lo_open)
+    b = _number(owner, f"{name}[1]", high, lo, lo_open=lo_open)
+    if a > b:
+        raise ValueError(f"{owner}.{name} must be (low, high) with low <= high, got {value!r}")
 
 
 def default_T_flange_camera() -> NDArray[np.float64]:
@@ -37,6 +64,21 @@ class DepthNoiseConfig:
     random_drop_prob: float = 0.002  # isolated random dropouts, per pixel
     enabled: bool = True  # False returns the noiseless depth (still quantised and range-limited)
 
+    def __post_init__(self) -> None:
+        own = "DepthNoiseConfig"
+        _number(own, "subpixel", self.subpixel, 0.0)
+        for name in ("focal_px", "baseline_m", "depth_unit_m", "discontinuity_m"):
+            _number(own, name, getattr(self, name), 0.0, lo_open=True, allow_inf=name == "discontinuity_m")
+        lo = _number(own, "min_range_m", self.min_range_m, 0.0)
+        hi = _number(own, "max_range_m", self.max_range_m, 0.0, lo_open=True, allow_inf=True)
+        if lo >= hi:
+            raise ValueError(f"DepthNoiseConfig: min_range_m {self.min_range_m} must be below max_range_m "
+                             f"{self.max_range_m}")
+        for name in ("discontinuity_drop_prob", "dark_drop_prob", "specular_drop_prob", "random_drop_prob"):
+            _number(own, name, getattr(self, name), 0.0, 1.0)
+        for name in ("dark_luma", "specular_luma"):
+            _number(own, name, getattr(self, name), allow_inf=True)
+
     def sigma_m(self, z_m: NDArray[np.float64] | float) -> NDArray[np.float64] | float:
         """Model standard deviation of depth (m) at range z (m), before quantisation."""
         return np.square(z_m) * self.subpixel / (self.focal_px * self.baseline_m)
@@ -57,6 +99,12 @@ class ColourConfig:
     shot_noise: float = 0.25  # signal-dependent noise: std = shot_noise * sqrt(level), grey levels
     enabled: bool = True  # False returns the clean render
 
+    def __post_init__(self) -> None:
+        _range("ColourConfig", "exposure_range", self.exposure_range, 0.0, lo_open=True)
+        _range("ColourConfig", "blur_sigma_px", self.blur_sigma_px, 0.0)
+        _number("ColourConfig", "read_noise", self.read_noise, 0.0)
+        _number("ColourConfig", "shot_noise", self.shot_noise, 0.0)
+
 
 @dataclass(frozen=True)
 class RenderConfig:
@@ -66,6 +114,12 @@ class RenderConfig:
     shadow_size: int = 1024  # shadow map resolution, px
     antialias_samples: int = 0  # multisample anti-aliasing samples (0 = off, fastest)
     randomize_lighting: bool = False  # draw new light positions and colours for every capture
+
+    def __post_init__(self) -> None:
+        for name, lo in (("shadow_size", 1), ("antialias_samples", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < lo:
+                raise ValueError(f"RenderConfig.{name} must be an integer >= {lo}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -80,6 +134,26 @@ class TexturedPlane:
     size_m: tuple[float, float]  # full width (along +x) and height (along y) of the rectangle, m
     T_base_plane: NDArray[np.float64]  # pose of the rectangle's centre in the base frame; it faces +z
     name: str = "board"  # geom name in the model
+
+    def __post_init__(self) -> None:
+        own = f"TexturedPlane({self.name!r})"
+        img = np.asarray(self.image_rgb)
+        if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3) or img.shape[0] == 0 or img.shape[1] == 0:
+            raise ValueError(f"{own}.image_rgb must be a non-empty HxWx3 (or HxW grey) image, got shape {img.shape}")
+        integral = img.dtype != np.bool_ and np.issubdtype(img.dtype, np.integer)
+        if not integral or (img.dtype != np.uint8 and (img.min() < 0 or img.max() > 255)):
+            raise ValueError(f"{own}.image_rgb must be uint8 RGB (0..255), got {img.dtype} "
+                             f"with values {img.min()}..{img.max()}")
+        try:
+            w, h = self.size_m
+        except (TypeError, ValueError):
+            raise ValueError(f"{own}.size_m must be (width, height) in m, got {self.size_m!r}") from None
+        # a plane of size 0 is infinite in MuJoCo
+        _number(own, "size_m[0]", w, 0.0, lo_open=True)
+        _number(own, "size_m[1]", h, 0.0, lo_open=True)
+        check_transform(self.T_base_plane, f"{own}.T_base_plane")
+        if not isinstance(self.name, str) or not self.name or any(c in self.name for c in "\"'<>&"):
+            raise ValueError(f"TexturedPlane.name must be a non-empty name without quotes or <>&, got {self.name!r}")
 
 
 @dataclass(frozen=True)
@@ -108,9 +182,15 @@ class SimConfig:
             Intrinsics.d435(self.width, self.height)
         except ValueError as exc:
             raise ValueError(f"SimConfig: image size {self.width}x{self.height}: {exc}") from None
-        T = np.asarray(self.T_flange_camera, dtype=float)
-        if T.shape != (4, 4):
-            raise ValueError(f"SimConfig.T_flange_camera must be 4x4, got {T.shape}")
+        check_transform(self.T_flange_camera, "SimConfig.T_flange_camera")
+        try:
+            cx, cy = self.pack_centre_m
+        except (TypeError, ValueError):
+            raise ValueError(f"SimConfig.pack_centre_m must be (x, y) in m, got {self.pack_centre_m!r}") from None
+        _number("SimConfig", "pack_centre_m[0]", cx)
+        _number("SimConfig", "pack_centre_m[1]", cy)
+        # NaN would silently switch collision checks off (no distance is below it)
+        _number("SimConfig", "collision_margin_m", self.collision_margin_m, 0.0)
         if not 0.0 < self.max_joint_jump_rad <= math.pi:
             raise ValueError(f"SimConfig.max_joint_jump_rad must be in (0, pi] rad, got {self.max_joint_jump_rad}")
         if not 0.0 <= self.visible_fraction_threshold <= 1.0:

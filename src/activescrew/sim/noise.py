@@ -58,6 +58,11 @@ def apply_depth_noise(
     ``luma`` is the rendered brightness (0..255) and ``metal`` marks pixels on metallic materials,
     which lose depth where they show a highlight. The true depth of background pixels must be 0.
     """
+    if depth_true_m.ndim != 2 or depth_true_m.size == 0:
+        raise ValueError(f"apply_depth_noise: depth must be a non-empty HxW array, got shape {depth_true_m.shape}")
+    if np.shape(luma) != depth_true_m.shape or np.shape(metal) != depth_true_m.shape:
+        raise ValueError(f"apply_depth_noise: luma {np.shape(luma)} and metal {np.shape(metal)} must have the "
+                         f"depth's shape {depth_true_m.shape}")
     z = depth_true_m.astype(np.float32)
     valid = (z >= cfg.min_range_m) & (z <= cfg.max_range_m)
     if cfg.enabled:
@@ -85,6 +90,9 @@ def apply_depth_noise(
 def apply_colour_model(rgb: NDArray[np.uint8], cfg: ColourConfig, rng: np.random.Generator,
                        bank: GaussianBank | None = None) -> NDArray[np.uint8]:
     """Exposure gain, slight blur and sensor noise on a clean HxWx3 uint8 render."""
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] == 0 or rgb.shape[1] == 0 or rgb.dtype != np.uint8:
+        raise ValueError(f"apply_colour_model: image must be a non-empty HxWx3 uint8 array, got {rgb.dtype} "
+                         f"{rgb.shape}")
     if not cfg.enabled:
         return rgb
     gain = float(rng.uniform(*cfg.exposure_range))

@@ -23,6 +23,9 @@ MAX_JOINT_SPEED_RAD_S = np.radians([120.0, 120.0, 180.0, 180.0, 180.0, 180.0])
 REACH_M = 1.3  # rated reach, m
 # Radii of the capsules that stand in for the links (base, upper arm, forearm, wrist 1-3), m.
 LINK_RADII_M = (0.095, 0.075, 0.06, 0.05, 0.05, 0.045)
+# Below this |sin q5| (read from the pose) the wrist is singular: q4 and q6 only matter as their sum, and
+# q6 is kept from the hint. Rounding leaves about 1e-16 in the entries it is read from.
+_WRIST_SINGULAR_SIN = 1e-12
 
 
 def _dh(theta: float, d: float, a: float, alpha: float) -> FloatArray:
@@ -110,10 +113,14 @@ def inverse(T_base_flange: ArrayLike, q_hint: ArrayLike | None = None, tol: floa
         c5 = float(np.clip(T16[2, 2], -1.0, 1.0))
         if abs(T16[2, 2]) > 1.0 + 1e-6:
             continue
+        # |sin q5| read off the rotation itself: acos of a cosine rounded to 1 - 1 ulp gives q5 = 1.5e-8,
+        # whose sine alone would not mark the wrist singular, and q6 would come from rounding noise
+        wrist_singular = math.hypot(T16[2, 0], T16[2, 1]) < _WRIST_SINGULAR_SIN
         for sign5 in (1.0, -1.0):
             q5 = sign5 * math.acos(c5)
             s5 = math.sin(q5)
-            q6 = float(hint[5]) if abs(s5) < 1e-9 else math.atan2(-T16[2, 1] / s5, T16[2, 0] / s5)
+            singular = abs(s5) < 1e-9 or wrist_singular
+            q6 = float(hint[5]) if singular else math.atan2(-T16[2, 1] / s5, T16[2, 0] / s5)
             T45 = _dh(q5, d5, 0.0, ALPHA[4])
             T56 = _dh(q6, d6, 0.0, ALPHA[5])
             T14 = T16 @ np.linalg.inv(T45 @ T56)
@@ -158,5 +165,7 @@ def ik_closest(T_base_flange: ArrayLike, q_current: ArrayLike) -> FloatArray | N
 
 def joint_move_duration(q_from: ArrayLike, q_to: ArrayLike, speed_scale: float = 1.0) -> float:
     """Time (s) of a synchronised joint move at the UR10e's maximum joint speeds times ``speed_scale``."""
+    if isinstance(speed_scale, bool) or not isinstance(speed_scale, int | float) or not 0.0 < speed_scale < math.inf:
+        raise ValueError(f"joint_move_duration: speed_scale must be a positive finite number, got {speed_scale!r}")
     dq = np.abs(_joints(q_to) - _joints(q_from))
     return float(np.max(dq / (MAX_JOINT_SPEED_RAD_S * speed_scale)))
