@@ -23,6 +23,17 @@ def shared_data_dir() -> Path:
     raise AssertionError("unreachable")
 
 
+@pytest.fixture
+def one_torch_thread():
+    """torch on one thread for the test (bit-for-bit comparisons of training runs), restored after."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     return shared_data_dir()

@@ -16,13 +16,7 @@ from activescrew.detection.engine import trainer
 from activescrew.detection.engine.trainer import load_state, train
 from tests.test_det_train import make_squares, small_cfg
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_ddp_ranks_get_the_same_number_of_steps() -> None:

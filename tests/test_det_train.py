@@ -26,13 +26,7 @@ from activescrew.detection.engine.trainer import (
     train,
 )
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make_squares(root: Path, n: int = 4, size: int = 128, seed: int = 0) -> Path:

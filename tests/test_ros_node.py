@@ -27,19 +27,24 @@ POSITION_TOL_M = 0.002  # the loop's localisation tolerance
 AXIS_TOL_DEG = 2.0
 
 
-def _run_in_namespace(out: Path, *args: str) -> dict[str, Any]:
-    """Run the runner in a fresh loopback-only network namespace (skips when one cannot be made)."""
+def _in_namespace(argv: list[str], timeout_s: float) -> subprocess.CompletedProcess[str]:
+    """Run ``python argv...`` in a fresh loopback-only network namespace (skips when rclpy is missing or
+    no namespace can be made)."""
     pytest.importorskip(
         "rclpy", exc_type=ImportError, reason="rclpy is not importable: install the ros extra (pip install -e '.[ros]')"
     )
     problem = netns_problem()
     if problem:
         pytest.skip(problem)
-    proc = subprocess.run(
-        ["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$0" "$@"', sys.executable, str(RUNNER), str(out),
-         *args],
-        capture_output=True, text=True, timeout=240, cwd=REPO,
+    return subprocess.run(
+        ["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$0" "$@"', sys.executable, *argv],
+        capture_output=True, text=True, timeout=timeout_s, cwd=REPO,
     )
+
+
+def _run_in_namespace(out: Path, *args: str) -> dict[str, Any]:
+    """Run the runner in a fresh loopback-only network namespace (skips when one cannot be made)."""
+    proc = _in_namespace([str(RUNNER), str(out), *args], timeout_s=240)
     assert proc.returncode == 0, f"runner failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     return dict(json.loads((out / "result.json").read_text()))
 
@@ -306,17 +311,7 @@ rclpy.shutdown()
 
 
 def test_frame_ids_and_parameters_are_checked(tmp_path):
-    pytest.importorskip(
-        "rclpy", exc_type=ImportError, reason="rclpy is not importable: install the ros extra (pip install -e '.[ros]')"
-    )
-    problem = netns_problem()
-    if problem:
-        pytest.skip(problem)
-    proc = subprocess.run(
-        ["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$0" "$@"', sys.executable, "-c", _CHECKS_SCRIPT,
-         str(tmp_path)],
-        capture_output=True, text=True, timeout=120, cwd=REPO,
-    )
+    proc = _in_namespace(["-c", _CHECKS_SCRIPT, str(tmp_path)], timeout_s=120)
     assert proc.returncode == 0, f"script failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     doc = json.loads((tmp_path / "result.json").read_text())
     # a bad value, or an integer for a float parameter, in --params / -p: a clear error and exit status 2
