@@ -71,8 +71,6 @@ def save_checkpoint(
     from safetensors.torch import save
 
     net = _unwrap(model)
-    stem = _stem(path_stem)
-    stem.parent.mkdir(parents=True, exist_ok=True)
     info: dict[str, Any] = {"channel_order": "rgb", **meta}
     info.update(format=FORMAT, format_version=FORMAT_VERSION, model=net.name, num_classes=net.num_classes)
     names = info.get("class_names")
@@ -85,7 +83,7 @@ def save_checkpoint(
     except TypeError as exc:
         raise ValueError(f"checkpoint meta is not JSON-serialisable: {exc}") from exc
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in net.state_dict().items()}
-    weights, sidecar = checkpoint_file(stem, ".safetensors"), checkpoint_file(stem, ".json")
+    weights, sidecar = checkpoint_file(path_stem, ".safetensors"), checkpoint_file(path_stem, ".json")
     write_bytes_atomically(weights, save(tensors, metadata={"format": FORMAT, "model": net.name}))
     write_bytes_atomically(sidecar, (text + "\n").encode())
     return weights, sidecar
@@ -246,11 +244,9 @@ def save_crop_net(
 
     from safetensors.torch import save
 
-    stem = _stem(path_stem)
-    stem.parent.mkdir(parents=True, exist_ok=True)
     info = {**meta, "format": fmt, "format_version": version, "config": asdict(config)}
     tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    weights, sidecar = checkpoint_file(stem, ".safetensors"), checkpoint_file(stem, ".json")
+    weights, sidecar = checkpoint_file(path_stem, ".safetensors"), checkpoint_file(path_stem, ".json")
     write_bytes_atomically(weights, save(tensors, metadata={"format": fmt}))
     write_bytes_atomically(sidecar, (json.dumps(info, indent=2, sort_keys=True) + "\n").encode())
     return weights, sidecar
@@ -261,8 +257,7 @@ def load_crop_net(
 ) -> tuple[nn.Module, dict[str, Any]]:
     """A network saved by ``save_crop_net`` in format ``fmt`` (eval mode) and its metadata; ``build``
     makes the empty network from the saved config dict; errors name the file and ``what`` it should be."""
-    stem = _stem(path)
-    sidecar, weights = checkpoint_file(stem, ".json"), checkpoint_file(stem, ".safetensors")
+    sidecar, weights = checkpoint_file(path, ".json"), checkpoint_file(path, ".safetensors")
     meta = read_sidecar(sidecar, f"{what} file")
     if not weights.is_file():
         raise FileNotFoundError(f"{what} file {weights} not found")
