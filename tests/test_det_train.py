@@ -135,7 +135,13 @@ def small_cfg(data: Path, out: Path, **kw) -> TrainConfig:
 def test_resume_after_interruption_reproduces_the_run(tmp_path: Path) -> None:
     data = make_squares(tmp_path / "data", n=5, size=96)
     full, cut = tmp_path / "full", tmp_path / "cut"
-    train(small_cfg(data, full), progress=False)
+    seen: list[dict] = []
+    train(small_cfg(data, full), progress=False, on_epoch_end=seen.append)
+    # the callback gets each epoch's metrics.csv row, with the epoch's training and evaluation times
+    logged = list(csv.DictReader((full / "metrics.csv").read_text().splitlines()))
+    assert [r["epoch"] for r in seen] == [1, 2, 3] and [int(r["epoch"]) for r in logged] == [1, 2, 3]
+    assert all(r["time_s"] > 0 and r["eval_s"] > 0 for r in seen)
+    assert [float(r["eval_s"]) for r in logged] == [r["eval_s"] for r in seen]
     train(small_cfg(data, cut), stop_after_epoch=1, progress=False)  # "killed" after epoch 1
     assert load_state(cut)[1]["epoch"] == 0
     train(small_cfg(data, cut), resume=cut, progress=False)

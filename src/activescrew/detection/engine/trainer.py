@@ -18,7 +18,7 @@ import math
 import os
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from copy import deepcopy
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -377,10 +377,12 @@ def _batches(ds: TrainDataset, order: np.ndarray, batch_size: int, workers: int)
 
 
 def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: int | None = None,
-          progress: bool = True) -> dict[str, Any]:
+          progress: bool = True, on_epoch_end: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Train (or resume ``resume``, a run folder, with ``cfg``'s epochs); returns the final metrics.
 
     ``stop_after_epoch`` ends the session after that epoch as if the process had been killed there.
+    ``on_epoch_end`` is called (first process only) with each epoch's ``metrics.csv`` row once that
+    epoch's checkpoints are written: ``time_s`` is its training time, ``eval_s`` its evaluation's (s).
     """
     rt = resolve_runtime(cfg)
     if cfg.threads:
@@ -472,7 +474,9 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
             if cfg.precise_bn_batches:
                 eval_model = precise_bn(eval_model, data.train, cfg.img_size, rt, channel_order,
                                         cfg.precise_bn_batches, per_rank)
+            t_eval = time.perf_counter()
             metrics = evaluate_model(eval_model, data.val, names, cfg.img_size, rt, cfg, channel_order, loss_mod)  # type: ignore[arg-type]
+            row["eval_s"] = round(time.perf_counter() - t_eval, 2)
             row.update({"val_loss": metrics.get("val_loss"), "mAP": metrics["mAP"], "mAP50": metrics["mAP50"],
                         "mAP75": metrics["mAP75"], "precision": metrics["precision"], "recall": metrics["recall"]})
         if is_main:
@@ -502,6 +506,8 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
                 "grad_scaler": step.scaler.state_dict() if step.scaler is not None else None,
                 "history": history, "channel_order": channel_order, "config": asdict(cfg)})
             _plots(run, history, metrics, names)
+            if on_epoch_end is not None:
+                on_epoch_end(dict(row))
         if stop_after_epoch is not None and epoch + 1 >= stop_after_epoch:
             break
     if writer is not None:
