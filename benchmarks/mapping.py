@@ -83,11 +83,6 @@ def run_pack(
     }
 
 
-def fmt(value: float | None, spec: str) -> str:
-    """``value`` formatted, or "n/a" where ``score_map`` has none (no map screws, no matches, ...)."""
-    return "n/a" if value is None else format(value, spec)
-
-
 def pooled_share(rows: list[dict[str, Any]], key: str, weight: str) -> float | None:
     """A per-pack share pooled over the packs that have one, weighted by its denominator (None: none has)."""
     have = [r for r in rows if r[key] is not None and r[weight]]
@@ -115,6 +110,7 @@ def package_versions() -> dict[str, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from activescrew.active.commands import fixed
     from activescrew.mapping.scan import MapConfig
 
     parser = argparse.ArgumentParser(
@@ -214,8 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(
             f"| {r['seed']} | {r['truth_screws']} / {r['in_sight_screws']} / {r['map_screws']} "
-            f"| {fmt(r['recall'], '.3f')} | {fmt(r['recall_in_sight'], '.3f')} | {fmt(r['precision'], '.3f')} "
-            f"| {fmt(r['median_position_error_mm'], '.2f')} | {fmt(r['median_axis_error_deg'], '.2f')} "
+            f"| {fixed(r['recall'], 3)} | {fixed(r['recall_in_sight'], 3)} | {fixed(r['precision'], 3)} "
+            f"| {fixed(r['median_position_error_mm'], 2)} | {fixed(r['median_axis_error_deg'], 2)} "
             f"| {r['cycle']['unresolved']} | {r['cycle']['per_screw_s']:.2f} |"
         )
     n_truth = sum(r["truth_screws"] for r in rows)
@@ -236,13 +232,13 @@ def main(argv: list[str] | None = None) -> int:
         if key == "recall":
             print(
                 f"| recall over the {n_sight} of {n_truth} screws a reachable view sees >= 30 % of "
-                f"(not the target's definition) | {fmt(summary['recall_in_sight'], '.3f')} | ({target}) | - |"
+                f"(not the target's definition) | {fixed(summary['recall_in_sight'], 3)} | ({target}) | - |"
             )
         if value is None:
             met = "n/a"
         else:
             met = "yes" if (value >= target if key in ("recall", "precision") else value <= target) else "no"
-        print(f"| {key} (pooled recall/precision, median of pack medians) | {fmt(value, '.3f')} | {target} | {met} |")
+        print(f"| {key} (pooled recall/precision, median of pack medians) | {fixed(value, 3)} | {target} | {met} |")
     screws = max(n_map, 1)
     parts: dict[str, float] = {}
     for r in rows:

@@ -116,14 +116,30 @@ def test_a_stale_sidecar_left_by_an_interrupted_save_is_not_used(tmp_path: Path)
     (tmp_path / "last.json").write_text(old_sidecar)
     weights_mtime = (tmp_path / "last.safetensors").stat().st_mtime
     os.utime(tmp_path / "last.json", (weights_mtime - 60, weights_mtime - 60))
-    with pytest.warns(UserWarning, match=r"last\.json is older than .*last\.safetensors.*interrupted"):
+    with pytest.warns(UserWarning, match=r"last\.json was written by another save than last\.safetensors.*interrupted"):
+        assert read_meta(tmp_path / "last")["epoch"] == 2
+    # the save's id decides, not the modification times: copied without them, the stale sidecar can be newer
+    os.utime(tmp_path / "last.json", (weights_mtime + 60, weights_mtime + 60))
+    with pytest.warns(UserWarning, match="another save"):
         assert read_meta(tmp_path / "last")["epoch"] == 2
     # no sidecar at all: the weights carry their metadata
     (tmp_path / "last.json").unlink()
     assert load_checkpoint(tmp_path / "last")[1]["epoch"] == 2
-    # a sidecar edited after the save is read as it is
-    (tmp_path / "last.json").write_text(old_sidecar.replace('"epoch": 1', '"epoch": 7'))
+    # this save's sidecar edited by hand is read as it is, also when a copy made it look older than the weights
+    save_checkpoint(tmp_path / "last", model, {"class_names": ["a", "b"], "epoch": 2})
+    edited = (tmp_path / "last.json").read_text().replace('"epoch": 2', '"epoch": 7')
+    (tmp_path / "last.json").write_text(edited)
+    weights_mtime = (tmp_path / "last.safetensors").stat().st_mtime
+    os.utime(tmp_path / "last.json", (weights_mtime - 60, weights_mtime - 60))
     assert read_meta(tmp_path / "last")["epoch"] == 7
+    # a sidecar without an id (written by hand, or by an older version): its modification time decides
+    no_id = json.loads(edited)
+    del no_id["save_id"]
+    (tmp_path / "last.json").write_text(json.dumps(no_id))
+    assert read_meta(tmp_path / "last")["epoch"] == 7  # newer than the weights
+    os.utime(tmp_path / "last.json", (weights_mtime - 60, weights_mtime - 60))
+    with pytest.warns(UserWarning, match=r"last\.json is older than"):
+        assert read_meta(tmp_path / "last")["epoch"] == 2
 
 
 def test_detector_class_names_that_do_not_match_the_model_name_the_file(tmp_path: Path) -> None:

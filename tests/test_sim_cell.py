@@ -400,6 +400,21 @@ def test_sensor_models_refuse_empty_or_mismatched_images() -> None:
                           DepthNoiseConfig(), rng)
 
 
+@pytest.mark.parametrize("level", [0, 100, 196])
+def test_colour_noise_std_is_read_plus_shot_noise(level: int) -> None:
+    from activescrew.sim.noise import apply_colour_model
+
+    # no gain or blur: only the noise, whose std is read_noise + shot_noise * sqrt(level) (docs/sim.md)
+    cfg = ColourConfig(exposure_range=(1.0, 1.0), blur_sigma_px=(0.0, 0.0))
+    out = apply_colour_model(np.full((200, 200, 3), level, np.uint8), cfg, np.random.default_rng(1))
+    diff = out.astype(np.float64) - level
+    expected = cfg.read_noise + cfg.shot_noise * math.sqrt(level)
+    if level == 0:  # clipped at black: a half-normal, whose rms is half the std's square
+        assert np.sqrt(np.mean(diff**2)) == pytest.approx(expected / math.sqrt(2), rel=0.05)
+    else:
+        assert diff.std() == pytest.approx(expected, rel=0.03)
+
+
 @pytest.mark.parametrize("seed", [-1, 2.5, "x", None])
 def test_bad_seed_is_refused_by_name(seed: object) -> None:
     with pytest.raises(ValueError, match="seed"):

@@ -267,10 +267,10 @@ def summarise(
         **({"post-detection boxes": boxes_label} if boxes_label is not None else {}),
         "iterations": len(result.iterations),
         "angle error per iteration (loop estimate, deg)": ", ".join(f"{it.angle_error_deg:.2f}" for it in its),
-        "perception per iteration (median ms, without the network)": _fixed(
+        "perception per iteration (median ms, without the network)": fixed(
             float(np.median(perception)) if perception else None, 1
         ),
-        "network forward per iteration (median ms)": _fixed(
+        "network forward per iteration (median ms)": fixed(
             float(np.median([it.timings_ms.get("detect", 0) for it in its])) if its else None, 1
         ),
         "simulated arm motion (s)": f"{sum(it.move_s for it in result.iterations):.2f}",
@@ -452,7 +452,7 @@ def _torch_threads() -> int | None:
     return int(torch.get_num_threads()) if torch is not None else None
 
 
-def _fixed(value: float | None, digits: int) -> str:
+def fixed(value: float | None, digits: int) -> str:
     """``value`` with ``digits`` decimals for the terminal, "n/a" for None."""
     return "n/a" if value is None else f"{value:.{digits}f}"
 
@@ -569,9 +569,9 @@ def run_experiment(args: argparse.Namespace) -> int:
                 f"| {100 * loop_row['mAP50']:.2f} / {100 * loop_row['mAP75']:.2f} |"
             )
     print(
-        f"median iterations {_fixed(out['median_iterations'], 1)}, "
-        f"median final angle error {_fixed(out['median_final_angle_error_deg'], 3)} deg, "
-        f"median target position error {_fixed(out['median_target_position_error_mm'], 3)} mm"
+        f"median iterations {fixed(out['median_iterations'], 1)}, "
+        f"median final angle error {fixed(out['median_final_angle_error_deg'], 3)} deg, "
+        f"median target position error {fixed(out['median_target_position_error_mm'], 3)} mm"
     )
     if args.json_out:
         write_text_atomically(args.json_out, json_text(out))

@@ -11,6 +11,7 @@ import json
 import logging
 import os
 import re
+import uuid
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -75,7 +76,8 @@ def save_checkpoint(
 
     net = _unwrap(model)
     info: dict[str, Any] = {"channel_order": "rgb", **meta}
-    info.update(format=FORMAT, format_version=FORMAT_VERSION, model=net.name, num_classes=net.num_classes)
+    info.update(format=FORMAT, format_version=FORMAT_VERSION, model=net.name, num_classes=net.num_classes,
+                save_id=uuid.uuid4().hex)  # pairs the two files of this save (_pair_meta)
     names = info.get("class_names")
     if names is not None and (not isinstance(names, list | tuple) or len(names) != net.num_classes):
         raise ValueError(f"meta['class_names'] must list {net.num_classes} names, got {names!r}")
@@ -110,23 +112,47 @@ def _embedded_meta(weights: Path) -> tuple[str, dict[str, Any]] | None:
 
 
 def _pair_meta(sidecar: Path, weights: Path, what: str) -> dict[str, Any]:
-    """A pair's metadata. A save writes the weights, then the sidecar: a sidecar that differs from the
-    copy inside the weights and is older than them is left from an interrupted save, and the copy is
-    used (with a warning); a newer one was edited by hand and is used as it is."""
+    """A pair's metadata. A save writes the weights, then the sidecar, both with the save's ``save_id``.
+    A sidecar that differs from the copy inside the weights is one of two things:
+    - left from an interrupted save: it names another save (or, without ids, is older than the
+      weights), and the copy is used, with a warning;
+    - edited by hand after this save: it names this save (or, without ids, is not older), and it is used
+      as it is. The ids decide where both files have one, so a copy that loses the files' modification
+      times does not turn an edited sidecar stale."""
     embedded = _embedded_meta(weights)
-    if embedded is None or (sidecar.is_file() and sidecar.stat().st_mtime >= weights.stat().st_mtime):
+    if embedded is None:
         return read_sidecar(sidecar, what)
     text, meta = embedded
-    if sidecar.is_file():
-        try:
-            stale = sidecar.read_text().rstrip("\n") != text
-        except (OSError, UnicodeDecodeError):
-            stale = True
-        if stale:
-            warnings.warn(f"{sidecar} is older than {weights} and differs from the metadata saved inside it (a "
-                          f"save interrupted between the two files); using the copy inside {weights.name}",
-                          stacklevel=3)
+    if not sidecar.is_file():
+        return meta
+    try:
+        side_text: str | None = sidecar.read_text()
+    except (OSError, UnicodeDecodeError):
+        side_text = None
+    if side_text is not None and side_text.rstrip("\n") == text:
+        return meta
+    own_id, side_id = meta.get("save_id"), _save_id(side_text)
+    if own_id is not None and side_id is not None:
+        if side_id == own_id:
+            return read_sidecar(sidecar, what)
+        reason = f"was written by another save than {weights.name}"
+    elif sidecar.stat().st_mtime >= weights.stat().st_mtime:
+        return read_sidecar(sidecar, what)
+    else:
+        reason = f"is older than {weights}"
+    warnings.warn(f"{sidecar} {reason} and differs from the metadata saved inside it (a save interrupted "
+                  f"between the two files); using the copy inside {weights.name}", stacklevel=3)
     return meta
+
+
+def _save_id(text: str | None) -> str | None:
+    """The ``save_id`` of a sidecar's JSON text (None: unreadable, not an object, or no id)."""
+    try:
+        doc = json.loads(text) if text is not None else None
+    except json.JSONDecodeError:
+        return None
+    value = doc.get("save_id") if isinstance(doc, dict) else None
+    return value if isinstance(value, str) else None
 
 
 def read_sidecar(sidecar: Path, what: str = "checkpoint metadata") -> dict[str, Any]:
@@ -284,7 +310,8 @@ def save_crop_net(
 
     from safetensors.torch import save
 
-    info = {**meta, "format": fmt, "format_version": version, "config": asdict(config)}
+    info = {**meta, "format": fmt, "format_version": version, "config": asdict(config),
+            "save_id": uuid.uuid4().hex}  # pairs the two files of this save (_pair_meta)
     tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
     weights, sidecar = checkpoint_file(path_stem, ".safetensors"), checkpoint_file(path_stem, ".json")
     text = json.dumps(info, indent=2, sort_keys=True)

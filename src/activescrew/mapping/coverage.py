@@ -92,7 +92,9 @@ class SurfaceSamples:
 
 
 def sample_surfaces(tiles: Sequence[SurfacePatch], spacing_m: float) -> SurfaceSamples:
-    """A grid of samples every ``spacing_m`` on each tile (cell centres), nothing observed yet."""
+    """A grid of samples at the cell centres of each tile, nothing observed yet: ``round(side / spacing_m)``
+    cells along each side (at least 1): on a side n cells long the spacing is within ``spacing_m / (2 n)``
+    of ``spacing_m`` (m)."""
     pts, nrm, idx = [], [], []
     for i, t in enumerate(tiles):
         y = np.cross(t.normal, t.x_axis)

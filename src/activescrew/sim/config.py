@@ -95,8 +95,9 @@ class ColourConfig:
 
     exposure_range: tuple[float, float] = (0.85, 1.15)  # per-frame gain drawn uniformly from this range
     blur_sigma_px: tuple[float, float] = (0.35, 0.8)  # Gaussian blur sigma range, px
-    read_noise: float = 2.0  # additive Gaussian noise std, grey levels (0..255)
-    shot_noise: float = 0.25  # signal-dependent noise: std = shot_noise * sqrt(level), grey levels
+    read_noise: float = 2.0  # signal-independent part of the noise std, grey levels (0..255)
+    shot_noise: float = 0.25  # signal-dependent part: the std is read_noise + shot_noise * sqrt(level)
+    # (the two parts add as stds, not in quadrature: a simple curve, 2-6 levels, not fitted to a D435)
     enabled: bool = True  # False returns the clean render
 
     def __post_init__(self) -> None:

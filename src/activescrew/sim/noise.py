@@ -101,7 +101,7 @@ def apply_colour_model(rgb: NDArray[np.uint8], cfg: ColourConfig, rng: np.random
     if sigma > 0:
         img = cv2.GaussianBlur(img, (0, 0), sigma)
     levels = np.arange(256, dtype=np.float32)
-    std_lut = cfg.read_noise + cfg.shot_noise * np.sqrt(levels)
+    std_lut = cfg.read_noise + cfg.shot_noise * np.sqrt(levels)  # added as stds: ColourConfig
     noise = _normal(img.shape, rng, bank) * std_lut[np.asarray(img, dtype=np.uint8)]
     noise += img
     np.clip(noise, 0, 255, out=noise)
