@@ -364,16 +364,28 @@ def epoch_order(seed: int, epoch: int, n: int, rank: int = 0, world_size: int = 
     return order[rank::world_size]
 
 
-def _batches(ds: TrainDataset, order: np.ndarray, batch_size: int, workers: int) -> Iterator[Any]:
+def _batches(ds: TrainDataset, order: np.ndarray, batch_size: int, workers: int, seed: int = 0) -> Iterator[Any]:
+    """The epoch's batches in ``order``, loaded by ``workers`` processes (0: here). The loader seeds its
+    workers from a generator of its own (``seed``), not from torch's global one, so the training state,
+    RNG included, does not depend on the number of workers (the augmentation draws its own, per image)."""
     if workers == 0:
         for start in range(0, len(order), batch_size):
             yield collate([ds[int(i)] for i in order[start : start + batch_size]])
         return
     batches = [order[s : s + batch_size].tolist() for s in range(0, len(order), batch_size)]
     loader: Any = torch.utils.data.DataLoader(
-        ds, batch_sampler=batches, num_workers=workers, collate_fn=collate  # type: ignore[arg-type]
+        ds, batch_sampler=batches, num_workers=workers, collate_fn=collate,  # type: ignore[arg-type]
+        worker_init_fn=_single_threaded_worker, generator=torch.Generator().manual_seed(seed),
     )
     yield from loader
+
+
+def _single_threaded_worker(_worker_id: int) -> None:
+    """A data-loader worker's OpenCV runs on one thread: torch already gives each worker one, and with
+    OpenCV's default (one thread per core) in every worker, N workers start N x cores threads."""
+    import cv2
+
+    cv2.setNumThreads(1)
 
 
 def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: int | None = None,
@@ -450,7 +462,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
         n = 0
         t0 = time.perf_counter()
         bar = _progress(iters_per_epoch, f"epoch {epoch + 1}/{cfg.epochs}", progress and is_main)
-        for images, targets, _ in _batches(train_ds, order, per_rank, cfg.workers):
+        for images, targets, _ in _batches(train_ds, order, per_rank, cfg.workers, seed=cfg.seed * 100_003 + epoch):
             lr = lr_at(cfg, it, iters_per_epoch)
             for g in opt.param_groups:
                 g["lr"] = lr
