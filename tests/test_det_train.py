@@ -166,8 +166,8 @@ def test_resume_after_interruption_reproduces_the_run(tmp_path: Path) -> None:
 
 
 def test_loader_workers_do_not_change_the_run(tmp_path: Path) -> None:
-    # every augmentation draw is seeded by (seed, epoch, image), and the workers' OpenCV runs single-threaded:
-    # two loader processes give the same batches, so the same weights, as loading in the training process
+    # every augmentation draw is seeded by (seed, epoch, image) and the loader seeds its workers from a
+    # generator of its own: two loader processes give the same state, RNG included, as loading here
     data = make_squares(tmp_path / "data", n=5, size=96)
     for workers, out in ((0, "w0"), (2, "w2")):
         train(small_cfg(data, tmp_path / out, epochs=2, workers=workers, eval_interval=2), progress=False)
@@ -175,19 +175,6 @@ def test_loader_workers_do_not_change_the_run(tmp_path: Path) -> None:
     assert ta.keys() == tb.keys()
     for k in ta:
         assert torch.equal(ta[k], tb[k]), k
-
-
-def test_a_loader_worker_runs_opencv_on_one_thread() -> None:
-    import cv2
-
-    from activescrew.detection.engine.trainer import _single_threaded_worker
-
-    before = cv2.getNumThreads()
-    try:
-        _single_threaded_worker(0)
-        assert cv2.getNumThreads() == 1
-    finally:
-        cv2.setNumThreads(before)
 
 
 @pytest.mark.slow

@@ -375,17 +375,9 @@ def _batches(ds: TrainDataset, order: np.ndarray, batch_size: int, workers: int,
     batches = [order[s : s + batch_size].tolist() for s in range(0, len(order), batch_size)]
     loader: Any = torch.utils.data.DataLoader(
         ds, batch_sampler=batches, num_workers=workers, collate_fn=collate,  # type: ignore[arg-type]
-        worker_init_fn=_single_threaded_worker, generator=torch.Generator().manual_seed(seed),
+        generator=torch.Generator().manual_seed(seed),
     )
     yield from loader
-
-
-def _single_threaded_worker(_worker_id: int) -> None:
-    """A data-loader worker's OpenCV runs on one thread: torch already gives each worker one, and with
-    OpenCV's default (one thread per core) in every worker, N workers start N x cores threads."""
-    import cv2
-
-    cv2.setNumThreads(1)
 
 
 def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: int | None = None,
