@@ -50,7 +50,7 @@ def main() -> None:
                       weights=args.weights, precision="bf16")
     rt = resolve_runtime(cfg)
     try:
-        data = load_dataset(cfg.data, None, False, val_fraction=0.1, seed=0)
+        data = load_dataset(args.data, None, False, val_fraction=0.1, seed=0)
         base, _, channel_order = build_training(cfg, len(data.class_names), rt)
     except (AnnotationError, FileNotFoundError, ValueError) as exc:
         raise SystemExit(f"kernel_gradients.py: error: {exc}") from None

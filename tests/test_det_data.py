@@ -17,6 +17,7 @@ from activescrew.detection.data import (
     collate,
     detect_format,
     load_dataset,
+    load_datasets,
     samples_to_coco,
     split_samples,
 )
@@ -447,3 +448,34 @@ def test_a_used_or_childless_category_is_kept(tmp_path: Path) -> None:
     _roboflow_coco(tmp_path, 4, cats, "a")
     ds = load_dataset(tmp_path)
     assert ds.class_names == ["screw", "hex"]
+
+
+def test_several_folders_are_joined_each_split_on_its_own(tmp_path: Path) -> None:
+    # a COCO folder (ids 1 = hex_screw, 2 = hex_nut) and a LabelImg folder whose classes.txt lists the
+    # classes the other way round: VOC labels go by name, so its nut is still class 1
+    make_coco(tmp_path / "coco")
+    make_voc(tmp_path / "voc", {f"{i}.png": [("hex_nut", 5, 5, 20, 15, 0)] for i in range(4)})
+    (tmp_path / "voc" / "classes.txt").write_text("hex_nut\nhex_screw\n")
+    data, formats = load_datasets([tmp_path / "coco", tmp_path / "voc"], val_fraction=0.25, seed=0)
+    assert formats == ["coco", "voc"] and data.class_names == ["hex_screw", "hex_nut"]
+    coco, voc = load_dataset(tmp_path / "coco", val_fraction=0.25), load_dataset(tmp_path / "voc", val_fraction=0.25)
+    assert [s.image_path for s in data.train] == [s.image_path for s in coco.train + voc.train]
+    assert [s.image_path for s in data.val] == [s.image_path for s in coco.val + voc.val]
+    assert len(voc.val) == 1  # each folder keeps its own 9:1-style share
+    voc_labels = {int(label) for s in data.train + data.val if s.image_path.parent.name == "JPEGImages"
+                  for label in s.labels}
+    assert voc_labels == {1}
+
+
+def test_joined_folders_must_number_the_classes_alike(tmp_path: Path) -> None:
+    make_coco(tmp_path / "a")
+    make_coco(tmp_path / "b")
+    doc = json.loads((tmp_path / "b" / "annotations.json").read_text())
+    doc["categories"] = [{"id": 1, "name": "hex_nut"}, {"id": 2, "name": "hex_screw"}]
+    (tmp_path / "b" / "annotations.json").write_text(json.dumps(doc))
+    with pytest.raises(AnnotationError, match=r"b/annotations\.json: categories \['hex_nut', 'hex_screw'\] differ"):
+        load_datasets([tmp_path / "a", tmp_path / "b"])
+    with pytest.raises(ValueError, match="no dataset folder"):
+        load_datasets([])
+    with pytest.raises(FileNotFoundError, match="missing"):
+        load_datasets([tmp_path / "a", tmp_path / "missing"])

@@ -177,6 +177,25 @@ def test_loader_workers_do_not_change_the_run(tmp_path: Path) -> None:
         assert torch.equal(ta[k], tb[k]), k
 
 
+def test_train_joins_several_data_folders(tmp_path: Path) -> None:
+    from activescrew.cli import main
+
+    a, b = make_squares(tmp_path / "a", n=4, size=96), make_squares(tmp_path / "b", n=4, size=96, seed=1)
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(a), str(b), "--out", str(run), "--epochs", "1", "--batch", "4",
+                 "--img-size", "64", "--warmup-epochs", "0", "--no-aug-epochs", "0", "--multiscale-range", "0",
+                 "--val-fraction", "0.25", "--device", "cpu", "--precision", "fp32", "--no-progress"]) == 0
+    cfg = TrainConfig.load(run / "config.json")
+    assert cfg.data == (str(a), str(b)) and cfg.data_folders == [str(a), str(b)]
+    assert TrainConfig(data=[str(a)]).data == str(a)  # one folder stays a string, as older config.json files have it
+    assert json.loads((run / "best.json").read_text())["dataset_format"] == "coco"
+    # both folders were trained on: 3 + 3 training images in batches of 4 is two steps
+    rows = list(csv.DictReader((run / "metrics.csv").read_text().splitlines()))
+    assert len(rows) == 1 and float(rows[0]["time_s"]) > 0
+    state = load_state(run)[1]
+    assert state["iteration"] == 2
+
+
 @pytest.mark.slow
 def test_tiny_run_overfits(tmp_path: Path) -> None:
     data = make_squares(tmp_path / "data", n=4, size=128)

@@ -50,7 +50,9 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
 
     d = TrainConfig()
     p = parser.add_argument
-    p("--data", help="dataset folder (LabelImg VOC, YOLO with data.yaml, COCO annotations.json or Roboflow COCO)")
+    p("--data", nargs="+", metavar="DIR",
+      help="dataset folder (LabelImg VOC, YOLO with data.yaml, COCO annotations.json or Roboflow COCO); several "
+           "folders are joined, each split on its own, with the first's class names")
     p("--val-data", help="separate validation folder (default: a seeded 9:1 split of --data)")
     p("--format", choices=["voc", "yolo", "coco"], help="dataset format (default: detected)")
     p("--skip-bad", action="store_true", default=None, help="skip unreadable images / unknown classes")
@@ -88,6 +90,8 @@ def run_train(args: argparse.Namespace) -> int:
     from activescrew.detection.engine.trainer import train
 
     given = {field: getattr(args, flag) for flag, field in _TRAIN_FLAGS.items() if getattr(args, flag) is not None}
+    if given.get("data"):
+        given["data"] = given["data"][0] if len(given["data"]) == 1 else tuple(given["data"])  # as TrainConfig keeps it
     if args.no_ema:
         given["ema"] = False
     if args.cpu_kernels:

@@ -8,6 +8,7 @@ from activescrew.detection.data.dataset import (
     collate,
     detect_format,
     load_dataset,
+    load_datasets,
     samples_to_coco,
     split_samples,
 )
@@ -22,6 +23,7 @@ __all__ = [
     "collate",
     "detect_format",
     "load_dataset",
+    "load_datasets",
     "samples_to_coco",
     "split_samples",
 ]

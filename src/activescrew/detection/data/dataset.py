@@ -156,6 +156,31 @@ def load_dataset(
     return DatasetIndex(root, fmt, names, train, val)
 
 
+def load_datasets(
+    roots: Sequence[str | Path],
+    format: Format | None = None,
+    skip_bad: bool = False,
+    class_names: Sequence[str] | None = None,
+    val_fraction: float = 0.1,
+    seed: int = 0,
+) -> tuple[DatasetIndex, list[Format]]:
+    """Several dataset folders as one, and each folder's format: each is read and split as
+    ``load_dataset`` does (its own split, else a seeded grouped split), then the splits are joined.
+    Every folder must have the first's class names (``class_names`` if given), in the same order where
+    its format numbers the classes (COCO, YOLO); VOC labels are matched by name. The index's ``root``
+    and ``format`` are the first folder's."""
+    if not roots:
+        raise ValueError("no dataset folder given")
+    first = load_dataset(roots[0], format, skip_bad, class_names, val_fraction, seed)
+    train, val, formats = list(first.train), list(first.val), [first.format]
+    for root in roots[1:]:
+        more = load_dataset(root, format, skip_bad, first.class_names, val_fraction, seed)
+        train += more.train
+        val += more.val
+        formats.append(more.format)
+    return DatasetIndex(first.root, first.format, first.class_names, train, val), formats
+
+
 def _verified(samples: list[Sample], skip_bad: bool) -> list[Sample]:
     out = []
     for s in samples:

@@ -28,7 +28,7 @@ class AugmentConfig:
 class TrainConfig:
     """Everything that defines a training run; saved as ``config.json`` in the run folder."""
 
-    data: str = ""  # dataset folder (VOC/LabelImg, YOLO or COCO layout)
+    data: str | tuple[str, ...] = ""  # dataset folder (VOC/LabelImg, YOLO or COCO layout), or several, joined
     val_data: str | None = None  # separate validation folder; then all of ``data`` is trained on
     format: str | None = None  # "voc" | "yolo" | "coco"; None = detected from the folder
     skip_bad: bool = False  # skip unreadable images / unknown classes with a warning instead of failing
@@ -73,6 +73,9 @@ class TrainConfig:
     # training: 6-9 % faster steps, off because paired fine-tunes with them evaluated worse (docs/detector.md)
 
     def __post_init__(self) -> None:
+        if isinstance(self.data, list | tuple):  # several folders (a JSON list): one folder stays a string
+            folders = tuple(str(d) for d in self.data)
+            object.__setattr__(self, "data", folders[0] if len(folders) == 1 else folders)
         if self.img_size % 32 or self.img_size <= 0:
             raise ValueError(f"img_size must be a positive multiple of 32, got {self.img_size}")
         if self.box_loss not in ("iou", "giou", "diou", "ciou", "logpolar"):
@@ -83,6 +86,11 @@ class TrainConfig:
             raise ValueError(f"precision must be auto, fp32, bf16 or fp16, got {self.precision!r}")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
+
+    @property
+    def data_folders(self) -> list[str]:
+        """``data`` as a list of folders."""
+        return [self.data] if isinstance(self.data, str) else list(self.data)
 
     @property
     def lr(self) -> float:

@@ -33,11 +33,11 @@ from activescrew.atomic import write_bytes_atomically, write_text_atomically
 from activescrew.detection.assigner import SimOTAAssigner
 from activescrew.detection.data.common import AnnotationError
 from activescrew.detection.data.dataset import (
-    DatasetIndex,
     EvalDataset,
     TrainDataset,
     collate,
     load_dataset,
+    load_datasets,
     samples_to_coco,
 )
 from activescrew.detection.engine.config import TrainConfig
@@ -398,15 +398,15 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
         torch.cuda.set_device(rt.device)
     run = Path(resume) if resume is not None else Path(cfg.out)
     is_main = rt.rank == 0
-    data: DatasetIndex = load_dataset(cfg.data, cfg.format, cfg.skip_bad, val_fraction=cfg.val_fraction,  # type: ignore[arg-type]
-                                      seed=cfg.seed)
+    data, formats = load_datasets(cfg.data_folders, cfg.format, cfg.skip_bad,  # type: ignore[arg-type]
+                                  val_fraction=cfg.val_fraction, seed=cfg.seed)
     names = data.class_names
     if cfg.val_data:
         val = load_dataset(cfg.val_data, cfg.format, cfg.skip_bad, class_names=names,  # type: ignore[arg-type]
                            val_fraction=cfg.val_fraction, seed=cfg.seed)
         data.train, data.val = data.train + data.val, val.train + val.val
     if not data.val:
-        raise AnnotationError(f"{cfg.data}: need at least 2 images to split into train/val, found "
+        raise AnnotationError(f"{', '.join(cfg.data_folders)}: need at least 2 images to split into train/val, found "
                               f"{len(data.train)} (or give a validation folder, --val-data)")
     model, opt, channel_order = build_training(cfg, len(names), rt)
     ema = ModelEMA(model, cfg.ema_decay) if cfg.ema else None
@@ -440,7 +440,8 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
         step.scaler.load_state_dict(scalars["grad_scaler"])  # fp16 loss scale and its growth counter
     writer = _tensorboard(run) if is_main else None
     meta_base = {"class_names": names, "input_size": [cfg.img_size, cfg.img_size], "channel_order": channel_order,
-                 "train_config": json.loads(cfg.to_json()), "dataset_format": data.format}
+                 "train_config": json.loads(cfg.to_json()),
+                 "dataset_format": data.format if len(set(formats)) == 1 else "+".join(formats)}
     from activescrew.detection.checkpoint import save_checkpoint
 
     metrics: dict[str, Any] = {}
