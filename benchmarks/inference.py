@@ -90,6 +90,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-reference", action="store_true", help="skip pixeltable-yolox")
     parser.add_argument("--no-int8", action="store_true", help="skip the int8 ONNX model")
     parser.add_argument("--json", action="store_true", help="also print the rows as JSON")
+    parser.add_argument("--ort-spinning", action="store_true",
+                        help="let ONNX Runtime's threads spin after each call (its default); off by default here, "
+                             "because with more than one thread they would spin through the next backend's turn "
+                             "in the round-robin and slow it")
     args = parser.parse_args(argv)
     from activescrew.detection.models.build import canonical_name
 
@@ -134,11 +138,11 @@ def main(argv: list[str] | None = None) -> int:
                 x = torch.rand(1, 3, size, size) * 255
                 x_cl = x.contiguous(memory_format=torch.channels_last)
                 onnx_path = export_onnx(ours, Path(tmp) / f"{name}-{size}.onnx", input_size=(size, size))
-                ort = OnnxModel(onnx_path, num_threads=args.threads)
+                ort = OnnxModel(onnx_path, num_threads=args.threads, allow_spinning=args.ort_spinning)
                 ort_int8 = None
                 if not args.no_int8:
                     int8_path = quantize_onnx(onnx_path, Path(tmp) / f"{name}-{size}-int8.onnx", synthetic_scenes(8))
-                    ort_int8 = OnnxModel(int8_path, num_threads=args.threads)
+                    ort_int8 = OnnxModel(int8_path, num_threads=args.threads, allow_spinning=args.ort_spinning)
 
                 def run(
                     model: torch.nn.Module, inp: torch.Tensor, bf16: bool = False
@@ -192,7 +196,9 @@ def main(argv: list[str] | None = None) -> int:
         ("reference_over_ort_int8", "reference / ORT int8"),
     ]
     cols = [c for c in cols if any(c[0] in r for r in rows)]
-    print(f"\nmedian ms, batch 1, {args.threads} threads, {args.runs} rounds after {args.warmup} warm-up\n")
+    spin = "spinning" if args.ort_spinning else "not spinning"
+    print(f"\nmedian ms, batch 1, {args.threads} threads (ONNX Runtime's {spin}), {args.runs} rounds after "
+          f"{args.warmup} warm-up\n")
     print("| " + " | ".join(title for _, title in cols) + " |")
     print("|" + "|".join("---" for _ in cols) + "|")
     for r in rows:

@@ -308,6 +308,11 @@ def test_onnx_export_parity_dynamic_batch_and_detector(tmp_path: Path) -> None:
     got = ort(x)
     assert got.shape == expected.shape
     torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-4)
+    # threads that sleep after each call (the inference benchmark's setting) give the same numbers
+    quiet = OnnxModel(path, num_threads=2, allow_spinning=False)
+    assert quiet.session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    assert ort.session.get_session_options().intra_op_num_threads == 0  # ONNX Runtime's own default
+    torch.testing.assert_close(quiet(x), got, rtol=0, atol=1e-5)
     det = Detector.from_checkpoint(path)
     assert det.input_size == (96, 128) and det.channel_order == "bgr"
     assert len(det.detect(np.zeros((50, 60, 3), np.uint8))) == 0

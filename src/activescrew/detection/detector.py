@@ -35,12 +35,18 @@ class DetectionResult:
 class OnnxModel:
     """An exported YOLOX run with ONNX Runtime on the CPU; called like the eval-mode torch model."""
 
-    def __init__(self, path: str | os.PathLike[str], num_threads: int | None = None) -> None:
+    def __init__(self, path: str | os.PathLike[str], num_threads: int | None = None,
+                 allow_spinning: bool = True) -> None:
+        """``num_threads``: intra-op threads (None: ONNX Runtime's default). ``allow_spinning=False`` makes
+        those threads sleep as soon as a call ends instead of spinning for the next one (ONNX Runtime's
+        default), which would take the cores from whatever runs next on them."""
         import onnxruntime as ort
 
         options = ort.SessionOptions()
         if num_threads is not None:
             options.intra_op_num_threads = num_threads
+        if not allow_spinning:
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.path = Path(path)
         self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
         self.input_name = self.session.get_inputs()[0].name
