@@ -193,6 +193,13 @@ def test_a_one_image_dataset_is_evaluated_with_split_all_and_refused_for_trainin
     assert "1 images (all split" in capsys.readouterr().out and "mAP50" in json.loads(out.read_text())
     assert main(["eval", "--data", str(data), "--weights", str(DEFAULT_WEIGHTS)]) == 2
     assert "no images in its val split (1 in all; --split all" in capsys.readouterr().err
+    # several folders are evaluated as one set
+    import shutil
+
+    shutil.copytree(data, tmp_path / "two")
+    assert main(["eval", "--data", str(data), str(tmp_path / "two"), "--weights", str(DEFAULT_WEIGHTS), "--split",
+                 "all"]) == 0
+    assert f"2 images (all split of {data}, {tmp_path / 'two'})" in capsys.readouterr().out
     assert main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--epochs", "1"]) == 2
     err = capsys.readouterr().err
     assert "need at least 2 images to split into train/val, found 1" in err and "--val-data" in err

@@ -132,7 +132,8 @@ def run_train(args: argparse.Namespace) -> int:
 
 def configure_eval(parser: argparse.ArgumentParser) -> None:
     p = parser.add_argument
-    p("--data", required=True, help="dataset folder")
+    p("--data", required=True, nargs="+", metavar="DIR",
+      help="dataset folder, or several (each split as `train` splits it, --split taken from each)")
     p("--weights", required=True, help="checkpoint (.safetensors/.json stem) or .onnx")
     p("--json", metavar="OUT", help="write the metrics (mAP, mAP50, mAP75 as fractions, per class) to OUT")
     p("--format", choices=["voc", "yolo", "coco"], help="dataset format (default: detected)")
@@ -163,25 +164,25 @@ def _input_side(text: str) -> int:
 
 @_clear_errors("eval", ValueError)
 def run_eval(args: argparse.Namespace) -> int:
-    from activescrew.detection.data.dataset import load_dataset, read_rgb, samples_to_coco
+    from activescrew.detection.data.dataset import load_datasets, read_rgb, samples_to_coco
     from activescrew.detection.detector import Detector
     from activescrew.detection.evaluate import coco_map, coco_predictions, format_table
 
     size = {} if args.input_size is None else {"input_size": (args.input_size, args.input_size)}
     det = Detector.from_checkpoint(args.weights, conf_threshold=args.conf, nms_iou=args.nms, flip_tta=args.flip_tta,
                                    **size)
-    data = load_dataset(args.data, args.format, args.skip_bad, class_names=det.class_names,
-                        val_fraction=args.val_fraction, seed=args.seed)
+    data, _ = load_datasets(args.data, args.format, args.skip_bad, class_names=det.class_names,
+                            val_fraction=args.val_fraction, seed=args.seed)
     samples = {"val": data.val, "train": data.train, "all": data.train + data.val}[args.split]
     if not samples:
-        raise ValueError(f"--data {args.data}: no images in its {args.split} split "
+        raise ValueError(f"--data {' '.join(args.data)}: no images in its {args.split} split "
                          f"({len(data.train) + len(data.val)} in all; --split all evaluates every image)")
     preds: list[dict[str, Any]] = []
     for i, s in enumerate(samples, start=1):
         r = det.detect(read_rgb(s.image_path))
         preds.extend(coco_predictions(i, r.boxes_xyxy, r.scores, r.labels))
     metrics = coco_map(samples_to_coco(samples, data.class_names), preds, score_threshold=args.operating_conf)
-    print(f"{len(samples)} images ({args.split} split of {args.data})")
+    print(f"{len(samples)} images ({args.split} split of {', '.join(args.data)})")
     print(format_table(metrics))
     if args.json:
         out = {k: v for k, v in metrics.items() if k != "pr_curves"}
