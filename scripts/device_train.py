@@ -12,6 +12,8 @@ On the GPU machine, after ``bash scripts/device_prepare.sh`` here (see scripts/d
     bash scripts/device_train.sh          # writes report.json, log.txt and the best checkpoint to $OUT
 
 Steps, each bounded by the budget (``--budget-s`` from the start):
+0. beside the rendering (the GPU is idle then), the training tests of exact resume and loader workers
+   on CUDA (``ACTIVESCREW_TEST_DEVICE=cuda``; ``--no-cuda-tests`` skips them);
 1. render ``--parts`` simulated datasets in parallel processes (half mixed views, half steeper ones, new
    seeds) and the two validation sets of the model card (seeds 9000 top, 9100 oblique); parts not
    done by ``--data-s`` are killed and left out;
@@ -215,6 +217,8 @@ def main() -> int:
     p.add_argument("--workers", type=int, default=14, help="data loader processes (14)")
     p.add_argument("--no-aug-fraction", type=float, default=0.15, help="share of the epochs without augmentation")
     p.add_argument("--device", default="auto", help="cuda, cpu or auto (auto)")
+    p.add_argument("--no-cuda-tests", dest="cuda_tests", action="store_false",
+                   help="skip the training tests on CUDA that run beside the rendering")
     p.add_argument("--smoke", action="store_true", help="a tiny CPU run of every step, to check the script")
     args = p.parse_args()
     if args.smoke:
@@ -243,11 +247,29 @@ def main() -> int:
     log(f"environment: {report['environment']}")
     save_report()
 
+    # 0. beside the rendering, which leaves the GPU idle: the training tests on it (exact resume, workers)
+    tests = None
+    if args.cuda_tests and report["environment"]["cuda_available"]:
+        tests_log = (args.work / "cuda_tests.txt").open("w")
+        cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_det_train.py",
+               "-k", "resume_after_interruption or loader_workers or joins_several"]
+        tests = subprocess.Popen(cmd, stdout=tests_log, stderr=subprocess.STDOUT,
+                                 env=dict(os.environ, ACTIVESCREW_TEST_DEVICE="cuda"))
+
     # 1. render
     val_top, val_obl = args.work / "val-top", args.work / "val-oblique"
     specs = [PartSpec(val_top, args.val_images, 9000, "top"), PartSpec(val_obl, args.val_images, 9100, "oblique")]
     specs += training_parts(args.work / "parts", args.parts, args.images_per_part, args.first_seed)
     done = render(specs, args.jobs, start + args.data_s, log)
+    if tests is not None:
+        try:
+            tests.wait(timeout=max(1.0, start + args.data_s + 30.0 - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            tests.kill()
+            tests.wait()
+        text = (args.work / "cuda_tests.txt").read_text(errors="replace")
+        report["cuda_tests"] = {"exit": tests.returncode, "output_tail": text[-4000:]}
+        log(f"training tests on CUDA: exit {tests.returncode}: {text.strip().splitlines()[-1] if text.strip() else ''}")
     if val_top not in done or val_obl not in done:
         report["error"] = "a validation set was not rendered"
         log(report["error"])

@@ -1,10 +1,15 @@
-"""Training engine: recipe pieces, exact resume after an interruption, and a tiny overfitting run."""
+"""Training engine: recipe pieces, exact resume after an interruption, and a tiny overfitting run.
+
+The small runs train on the CPU; ``ACTIVESCREW_TEST_DEVICE=cuda`` runs them on a GPU instead (the
+prepared GPU run does, scripts/device_train.py), to check there that a resumed run is the same.
+"""
 
 from __future__ import annotations
 
 import csv
 import json
 import math
+import os
 from pathlib import Path
 
 import cv2
@@ -123,10 +128,13 @@ def test_ema_ramps_in() -> None:
     assert ema.module.weight.item() == pytest.approx(1 - 0.9998 * (1 - math.exp(-1 / 2000)), rel=1e-6)
 
 
+TEST_DEVICE = os.environ.get("ACTIVESCREW_TEST_DEVICE", "cpu")
+
+
 def small_cfg(data: Path, out: Path, **kw) -> TrainConfig:
     base = {"data": str(data), "out": str(out), "model": "yolox-nano", "epochs": 3, "batch_size": 2, "img_size": 64,
             "warmup_epochs": 1, "no_aug_epochs": 1, "multiscale_range": 1, "multiscale_interval": 1,
-            "val_fraction": 0.25, "device": "cpu", "precision": "fp32", "eval_interval": 1,
+            "val_fraction": 0.25, "device": TEST_DEVICE, "precision": "fp32", "eval_interval": 1,
             "augment": AugmentConfig(mixup_prob=0.5)}
     base.update(kw)
     return TrainConfig(**base)  # type: ignore[arg-type]
@@ -184,7 +192,7 @@ def test_train_joins_several_data_folders(tmp_path: Path) -> None:
     run = tmp_path / "run"
     assert main(["train", "--data", str(a), str(b), "--out", str(run), "--epochs", "1", "--batch", "4",
                  "--img-size", "64", "--warmup-epochs", "0", "--no-aug-epochs", "0", "--multiscale-range", "0",
-                 "--val-fraction", "0.25", "--device", "cpu", "--precision", "fp32", "--no-progress"]) == 0
+                 "--val-fraction", "0.25", "--device", TEST_DEVICE, "--precision", "fp32", "--no-progress"]) == 0
     cfg = TrainConfig.load(run / "config.json")
     assert cfg.data == (str(a), str(b)) and cfg.data_folders == [str(a), str(b)]
     assert TrainConfig(data=[str(a)]).data == str(a)  # one folder stays a string, as older config.json files have it
