@@ -243,6 +243,12 @@ def main() -> int:
     def save_report() -> None:
         (args.out / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
 
+    def fail(message: str) -> int:
+        report["error"] = message
+        log(message)
+        save_report()
+        return 1
+
     report["environment"] = environment()
     log(f"environment: {report['environment']}")
     save_report()
@@ -267,20 +273,15 @@ def main() -> int:
         except subprocess.TimeoutExpired:
             tests.kill()
             tests.wait()
+        tests_log.close()
         text = (args.work / "cuda_tests.txt").read_text(errors="replace")
         report["cuda_tests"] = {"exit": tests.returncode, "output_tail": text[-4000:]}
         log(f"training tests on CUDA: exit {tests.returncode}: {text.strip().splitlines()[-1] if text.strip() else ''}")
     if val_top not in done or val_obl not in done:
-        report["error"] = "a validation set was not rendered"
-        log(report["error"])
-        save_report()
-        return 1
+        return fail("a validation set was not rendered")
     parts = [d for d in done if d not in (val_top, val_obl)]
     if not parts:
-        report["error"] = "no training part was rendered"
-        log(report["error"])
-        save_report()
-        return 1
+        return fail("no training part was rendered")
     train_data, val_data = args.work / "train", args.work / "val"
     report["train_data"] = merge_coco_folders(parts, train_data)
     report["val_data"] = merge_coco_folders([val_top, val_obl], val_data)

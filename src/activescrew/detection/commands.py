@@ -86,12 +86,12 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
 
 @_clear_errors("train")
 def run_train(args: argparse.Namespace) -> int:
-    from activescrew.detection.engine.config import TrainConfig
+    from activescrew.detection.engine.config import TrainConfig, data_value
     from activescrew.detection.engine.trainer import train
 
     given = {field: getattr(args, flag) for flag, field in _TRAIN_FLAGS.items() if getattr(args, flag) is not None}
     if given.get("data"):
-        given["data"] = given["data"][0] if len(given["data"]) == 1 else tuple(given["data"])  # as TrainConfig keeps it
+        given["data"] = data_value(given["data"])  # as TrainConfig keeps it, so --resume compares like with like
     if args.no_ema:
         given["ema"] = False
     if args.cpu_kernels:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,15 @@ class AugmentConfig:
     mosaic_scale: tuple[float, float] = (0.1, 2.0)  # random scale range of the mosaic affine
     mixup_scale: tuple[float, float] = (0.5, 1.5)  # random scale of the MixUp image
     shear: float = 2.0  # random shear range, +- deg
+
+
+def data_value(data: str | Sequence[str]) -> str | tuple[str, ...]:
+    """``TrainConfig.data`` as it is kept: one folder as a string (as older config.json files have it),
+    several (a list from the CLI or JSON) as a tuple."""
+    if isinstance(data, str):
+        return data
+    folders = tuple(str(d) for d in data)
+    return folders[0] if len(folders) == 1 else folders
 
 
 @dataclass(frozen=True)
@@ -73,9 +83,7 @@ class TrainConfig:
     # training: 6-9 % faster steps, off because paired fine-tunes with them evaluated worse (docs/detector.md)
 
     def __post_init__(self) -> None:
-        if isinstance(self.data, list | tuple):  # several folders (a JSON list): one folder stays a string
-            folders = tuple(str(d) for d in self.data)
-            object.__setattr__(self, "data", folders[0] if len(folders) == 1 else folders)
+        object.__setattr__(self, "data", data_value(self.data))
         if self.img_size % 32 or self.img_size <= 0:
             raise ValueError(f"img_size must be a positive multiple of 32, got {self.img_size}")
         if self.box_loss not in ("iou", "giou", "diou", "ciou", "logpolar"):
