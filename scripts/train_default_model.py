@@ -67,7 +67,8 @@ def main() -> None:
     parser.add_argument("--views", choices=sorted(DATA), default="top", help="training views (stage ft640)")
     parser.add_argument("--init", help=f"checkpoint stage ft640 starts from (default: stage 1's best, epoch 36: "
                                        f"{STAGE1_BEST})")
-    parser.add_argument("--data", help="training folder (default: data/sim-top or data/sim-mixed, by --views)")
+    parser.add_argument("--data", nargs="+", help="training folder(s) (default: data/sim-top or data/sim-mixed, by "
+                                                  "--views)")
     parser.add_argument("--epochs", type=int, default=24, help="total epochs of the run (24; with --resume: the new "
                                                                "total)")
     parser.add_argument("--no-aug-epochs", type=int, help="final epochs without augmentation (default 4 base, 6 ft640)")
@@ -90,15 +91,16 @@ def main() -> None:
     if args.stop_after_epoch is not None and not 1 <= args.stop_after_epoch <= args.epochs:
         parser.error(f"--stop-after-epoch must be in 1..--epochs ({args.epochs}), got {args.stop_after_epoch}")
     out = args.out or ("runs/nano-sim-top" if base else f"runs/ft640-{args.views}")
-    data = args.data or DATA[args.views]
-    if not Path(data).is_dir():
-        hint = "" if args.data else " (make it with the `activescrew sim dataset` command in this file's docstring)"
-        parser.error(f"training folder {data} not found{hint}")
+    data = tuple(args.data) if args.data else (DATA[args.views],)
+    for folder in data:
+        if not Path(folder).is_dir():
+            hint = "" if args.data else " (make it with the `activescrew sim dataset` command in this file's docstring)"
+            parser.error(f"training folder {folder} not found{hint}")
     init = None if base else (args.init or STAGE1_BEST)
     if args.resume and not (Path(out) / "config.json").is_file():
         parser.error(f"--resume: {out} is not a run folder (no config.json); --out names the run")
     cfg = TrainConfig(
-        data=data,
+        data=data if len(data) > 1 else data[0],
         val_data="data/sim-val-top",
         model="yolox-nano",
         weights=init,

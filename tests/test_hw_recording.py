@@ -108,6 +108,13 @@ def test_run_and_map_record_their_frames(tmp_path) -> None:
     iterations = json.loads(out.read_text())["iterations"]
     frames = list(read_recording(tmp_path / "run"))
     assert len(frames) >= len(iterations)
+    # in simulation every frame also gets its true boxes, so the recording is a training set as it is
+    from activescrew.detection.data import load_dataset
+
+    assert len(list((tmp_path / "run" / "Annotations").glob("*.xml"))) == len(frames)
+    data = load_dataset(tmp_path / "run", val_fraction=0.5)
+    assert data.format == "voc" and len(data.train) + len(data.val) == len(frames)
+    assert sum(len(s.boxes) for s in data.train + data.val) >= len(frames)  # the loop looks at screws
     for it, frame in zip(iterations, frames, strict=False):  # each iteration's frame, with its pose
         np.testing.assert_allclose(frame.T_base_camera, it["T_base_camera"], atol=1e-6)
     with pytest.raises(SystemExit, match="--record: .*not empty"):
@@ -119,6 +126,27 @@ def test_run_and_map_record_their_frames(tmp_path) -> None:
     assert len(list(read_recording(tmp_path / "map"))) >= views
     with pytest.raises(SystemExit, match="--record: --plan-only captures no views"):
         main(["map", "--sim", "--plan-only", "--record", str(tmp_path / "plan")])
+
+
+def test_labels_are_written_before_the_frame_counts(tmp_path) -> None:
+    calls = []
+
+    def labeller(frame: RGBDFrame, name: str) -> str:
+        calls.append(name)
+        if len(calls) == 2:
+            raise RuntimeError("labeller failed")
+        return f"<annotation><filename>{name}</filename></annotation>"
+
+    camera = RecordingCamera(_Camera(True), tmp_path / "rec", labeller=labeller)
+    camera.read()
+    with pytest.raises(RuntimeError, match="labeller failed"):
+        camera.read()
+    assert calls == ["000001.png", "000002.png"]
+    assert (tmp_path / "rec" / "Annotations" / "000001.xml").read_text().startswith("<annotation><filename>000001")
+    assert not (tmp_path / "rec" / "Annotations" / "000002.xml").exists()
+    assert len(list(read_recording(tmp_path / "rec"))) == 1  # the failed frame has no JSON
+    camera.read()  # the next frame takes the failed one's number
+    assert (tmp_path / "rec" / "Annotations" / "000002.xml").exists()
 
 
 def test_a_recording_labelled_in_labelimg_is_a_training_dataset(tmp_path) -> None:

@@ -199,3 +199,32 @@ def test_preview_refuses_bad_tiles(tmp_path: Path, args: list[str], text: str) -
     with pytest.raises(SystemExit, match=text):
         main(["sim", "preview", "--out", str(tmp_path / "m.png"), *args])
     assert not (tmp_path / "m.png").exists()
+
+
+def test_truth_labeller_labels_the_frame_just_captured(tmp_path: Path) -> None:
+    from activescrew.detection.data.voc import read_voc_file
+    from activescrew.sim import SimCell
+    from activescrew.sim.config import SimConfig
+    from activescrew.sim.dataset import truth_labeller
+    from activescrew.sim.pack import CLASS_NAMES
+
+    with SimCell(12, SimConfig(width=320, height=240, visible_fraction_threshold=0.5)) as cell:
+        label = truth_labeller(cell)
+        cell.teleport_camera(cell.oblique_start_pose(0, np.random.default_rng(4)))
+        frame = cell.capture()
+        truths = [t for t in cell.ground_truth() if t.box_xyxy is not None and t.visible_pixels >= 6]
+        xml = label(frame, "000001.png")
+    (tmp_path / "images").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "000001.png"), frame.rgb[:, :, ::-1])
+    (tmp_path / "000001.xml").write_text(xml)
+    sample = read_voc_file(tmp_path / "000001.xml", CLASS_NAMES, [tmp_path / "images"])
+    assert (sample.width, sample.height) == (320, 240)
+    clear = [t for t in truths if t.visible_fraction >= 0.5]
+    crowd = [t for t in truths if t.visible_fraction < 0.5]
+    assert clear and crowd  # the cell's own crowd threshold splits them
+    for kept, boxes, labels in ((clear, sample.boxes, sample.labels), (crowd, sample.ignore, sample.ignore_labels)):
+        want = np.array([[round(v) for v in t.box_xyxy] for t in kept], np.float32)
+        order = np.lexsort(want.T[::-1])
+        got_order = np.lexsort(np.asarray(boxes).T[::-1])
+        np.testing.assert_array_equal(np.asarray(boxes)[got_order], want[order])
+        np.testing.assert_array_equal(np.asarray(labels)[got_order], np.array([t.class_id for t in kept])[order])

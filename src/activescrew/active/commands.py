@@ -48,7 +48,8 @@ def add_cell_options(parser: argparse.ArgumentParser, verb: str) -> None:
     parser.add_argument("--limits", help="safety limits file (TOML or JSON); default: the conservative defaults")
     parser.add_argument("--record", metavar="DIR",
                         help="write every captured RGB-D frame with its camera pose into DIR (new or empty): "
-                             "images/ (RGB PNG, opens in LabelImg), depth/ (16-bit PNG, 0.1 mm), poses/ (JSON)")
+                             "images/ (RGB PNG, opens in LabelImg), depth/ (16-bit PNG, 0.1 mm), poses/ (JSON); "
+                             "in simulation also Annotations/ (the true boxes, LabelImg VOC: a training set)")
     parser.add_argument("--tcp-offset-m", type=float, nargs=3, metavar=("X", "Y", "Z"),
                         help="tool tip in the flange frame, m, sent with setTcp; the safety limits then bound "
                              "the tip (default 0 0 0: TCP = flange)")  # fmt: skip
@@ -326,7 +327,7 @@ def _run_sim(args: argparse.Namespace, report: str | None, json_out: str | None,
     from activescrew.sim import SimCell
 
     with SimCell(args.seed) as cell:
-        cell.camera = recorded(cell.camera, getattr(args, "record", None), cell.arm)
+        cell.camera = recorded(cell.camera, getattr(args, "record", None), cell.arm, cell)
         detector, label = _sim_detector(args, cell)
         refiner, boxes_label = load_box_refiner(args)
         episode = run_episode(
@@ -379,16 +380,22 @@ def _run_real(args: argparse.Namespace) -> int:
     return 0 if result.post_detected else 1
 
 
-def recorded(camera: Any, folder: str | None, arm: Any = None) -> Any:
+def recorded(camera: Any, folder: str | None, arm: Any = None, cell: Any = None) -> Any:
     """``camera``, or with ``--record DIR`` the same camera writing every frame it returns into DIR
-    (``hardware.recording.RecordingCamera``; the pose from ``arm`` where a frame carries none);
-    SystemExit naming a folder that is not new or empty."""
+    (``hardware.recording.RecordingCamera``; the pose from ``arm`` where a frame carries none; with a
+    simulated ``cell`` also its true boxes as LabelImg VOC); SystemExit naming a folder that is not new
+    or empty."""
     if not folder:
         return camera
     from activescrew.hardware.recording import RecordingCamera, RecordingError
 
+    labeller = None
+    if cell is not None:
+        from activescrew.sim.dataset import truth_labeller
+
+        labeller = truth_labeller(cell)
     try:
-        return RecordingCamera(camera, folder, arm)
+        return RecordingCamera(camera, folder, arm, labeller)
     except RecordingError as exc:
         raise SystemExit(f"--record: {exc}") from None
 

@@ -6,7 +6,9 @@ each frame it returns as ``images/NNNNNN.png`` (8-bit RGB), ``depth/NNNNNN.png``
 timestamp), each file written whole, the JSON last. The pose is the frame's own or, where the camera
 reports none, the arm's at that moment. ``images/`` opens in LabelImg as it is: saved to
 ``Annotations/`` beside it, the labels make the folder a dataset ``activescrew train`` reads (VOC), to
-fine-tune on frames of a real cell. ``read_recording`` gives the frames back for offline checks.
+fine-tune on frames of a real cell. A ``labeller`` (the simulator's true boxes,
+``sim.dataset.truth_labeller``) writes ``Annotations/NNNNNN.xml`` itself, before the JSON.
+``read_recording`` gives the frames back for offline checks.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -36,15 +38,18 @@ class RecordingCamera(Camera):
     """A camera whose every returned frame is also written to ``folder`` (new or empty), numbered from 1.
 
     ``arm`` gives the pose of frames that carry none (``T_base_camera`` None); without it such frames
-    are recorded without a pose.
+    are recorded without a pose. ``labeller(frame, image_file_name)``, called right after each read,
+    returns the frame's LabelImg VOC XML, written to ``Annotations/``.
     """
 
-    def __init__(self, camera: Camera, folder: str | Path, arm: Arm | None = None) -> None:
+    def __init__(self, camera: Camera, folder: str | Path, arm: Arm | None = None,
+                 labeller: Callable[[RGBDFrame, str], str] | None = None) -> None:
         self.camera = camera
         self.folder = Path(folder)
         if self.folder.exists() and (not self.folder.is_dir() or any(self.folder.iterdir())):
             raise RecordingError(f"recording folder {self.folder} exists and is not empty (give a new one)")
         self.arm = arm
+        self.labeller = labeller
         self.frames = 0
 
     def connect(self) -> None:
@@ -65,13 +70,17 @@ class RecordingCamera(Camera):
                 pose = self.arm.camera_pose()
             except ArmError:
                 pose = None  # the frame is still worth keeping; the arm's fault surfaces where it moves
-        self.frames += 1
-        write_frame(self.folder, self.frames, frame, pose)
+        index = self.frames + 1
+        labels = None if self.labeller is None else self.labeller(frame, f"{index:06d}.png")
+        write_frame(self.folder, index, frame, pose, labels)
+        self.frames = index
         return frame
 
 
-def write_frame(folder: Path, index: int, frame: RGBDFrame, T_base_camera: Any = None) -> Path:
-    """Write one frame as ``images/``, ``depth/`` and ``poses/{index:06d}`` in ``folder``; returns the JSON."""
+def write_frame(folder: Path, index: int, frame: RGBDFrame, T_base_camera: Any = None,
+                voc_xml: str | None = None) -> Path:
+    """Write one frame as ``images/``, ``depth/`` and ``poses/{index:06d}`` in ``folder`` (and
+    ``voc_xml`` as ``Annotations/{index:06d}.xml``); returns the JSON."""
     import cv2
 
     name = f"{index:06d}"
@@ -91,6 +100,8 @@ def write_frame(folder: Path, index: int, frame: RGBDFrame, T_base_camera: Any =
     }
     write_bytes_atomically(folder / "images" / f"{name}.png", rgb_png.tobytes())
     write_bytes_atomically(folder / "depth" / f"{name}.png", depth_png.tobytes())
+    if voc_xml is not None:
+        write_text_atomically(folder / "Annotations" / f"{name}.xml", voc_xml)
     # the JSON last: a frame counts once its JSON exists, so a run killed mid-frame leaves no half frame
     return write_text_atomically(folder / "poses" / f"{name}.json", json.dumps(meta, indent=1) + "\n")
 

@@ -262,7 +262,7 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
     from activescrew.active.commands import recorded
 
     with SimCell(args.seed) as cell:
-        cell.camera = recorded(cell.camera, args.record, cell.arm)
+        cell.camera = recorded(cell.camera, args.record, cell.arm, cell)
         if args.pack_box == "view":
             box = _box_from_sim_overview(cell, args.overview_height)
         patches = patches_from_pack(cell.pack) if box is None else patches_from_box(*box)

@@ -8,6 +8,8 @@ Layout of ``out``:
   cameras.json             intrinsics (width, height, fx, fy, cx, cy, depth_scale) and every T_base_camera
 Screws seen with a visible fraction under the threshold are kept and marked ``iscrowd = 1`` (COCO)
 and ``<difficult>1</difficult>`` (VOC), so evaluation ignores rather than penalises them.
+``truth_labeller`` gives the same VOC labels for the frames a run records in the simulator
+(``--record DIR``), which makes such a recording a dataset of the views the run itself takes.
 ``out`` must not exist or be empty: everything is written to a staging folder beside it that is moved
 to ``out`` only when complete, so a failed or interrupted run leaves no partial dataset at ``out``.
 """
@@ -19,14 +21,14 @@ import os
 import shutil
 import tempfile
 import xml.etree.ElementTree as ET
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from activescrew.hardware.interfaces import CollisionError, UnreachablePose
+from activescrew.hardware.interfaces import CollisionError, RGBDFrame, UnreachablePose
 from activescrew.sim.cell import ScrewTruth, SimCell
 from activescrew.sim.config import RenderConfig, SimConfig
 from activescrew.sim.pack import CLASS_NAMES
@@ -71,7 +73,17 @@ class DatasetConfig:
                          visible_fraction_threshold=self.visible_fraction_threshold)
 
 
-def _voc_xml(file_name: str, width: int, height: int, objects: list[tuple[ScrewTruth, bool]]) -> ET.ElementTree:
+def labelled_truths(truths: Sequence[ScrewTruth], min_visible_pixels: int = 6,
+                    crowd_below: float = 0.3) -> list[tuple[ScrewTruth, bool]]:
+    """The screws of one frame worth a label, each with its crowd flag: those with a box and at least
+    ``min_visible_pixels`` visible pixels, crowd when less than ``crowd_below`` of them is visible."""
+    return [(t, t.visible_fraction < crowd_below) for t in truths
+            if t.box_xyxy is not None and t.visible_pixels >= min_visible_pixels]
+
+
+def truth_voc_xml(file_name: str, width: int, height: int, objects: Sequence[tuple[ScrewTruth, bool]]) -> str:
+    """Pascal VOC XML as LabelImg writes it for one image (px, 1-based inclusive indices), each object
+    ``(truth, crowd)`` with crowd ones marked ``difficult``."""
     root = ET.Element("annotation")
     ET.SubElement(root, "folder").text = "images"
     ET.SubElement(root, "filename").text = file_name
@@ -98,9 +110,22 @@ def _voc_xml(file_name: str, width: int, height: int, objects: list[tuple[ScrewT
         ET.SubElement(box, "ymin").text = str(y1 + 1)
         ET.SubElement(box, "xmax").text = str(x2)
         ET.SubElement(box, "ymax").text = str(y2)
-    tree = ET.ElementTree(root)
-    ET.indent(tree, space="\t")
-    return tree
+    ET.indent(root, space="\t")
+    return ET.tostring(root, encoding="unicode")
+
+
+def truth_labeller(cell: SimCell, min_visible_pixels: int = 6) -> Callable[[RGBDFrame, str], str]:
+    """Labels for ``RecordingCamera``: the VOC XML of the cell's true screws in the frame just captured
+    (call it right after the read, before the cell renders again), crowd below the cell's
+    ``visible_fraction_threshold``."""
+    crowd_below = cell.config.visible_fraction_threshold
+
+    def label(frame: RGBDFrame, file_name: str) -> str:
+        height, width = frame.rgb.shape[:2]
+        objects = labelled_truths(cell.ground_truth(), min_visible_pixels, crowd_below)
+        return truth_voc_xml(file_name, width, height, objects)
+
+    return label
 
 
 def _imwrite(path: Path, image: np.ndarray) -> None:
@@ -170,12 +195,10 @@ def _write_dataset(out: Path, cfg: DatasetConfig, progress: Callable[[int], None
             images.append({"id": index + 1, "file_name": name, "width": cfg.width, "height": cfg.height})
             screw_map = frame.meta["screw_id_map"]
             assert isinstance(screw_map, np.ndarray)
-            voc_objects = []
-            for t in truth:
-                if t.box_xyxy is None or t.visible_pixels < cfg.min_visible_pixels:
-                    continue
-                crowd = t.visible_fraction < cfg.visible_fraction_threshold
+            voc_objects = labelled_truths(truth, cfg.min_visible_pixels, cfg.visible_fraction_threshold)
+            for t, crowd in voc_objects:
                 n_crowd += int(crowd)
+                assert t.box_xyxy is not None  # labelled_truths keeps only boxed screws
                 x1, y1, x2, y2 = t.box_xyxy
                 ann_id += 1
                 annotations.append({
@@ -191,9 +214,8 @@ def _write_dataset(out: Path, cfg: DatasetConfig, progress: Callable[[int], None
                     "position_base_m": [round(float(v), 6) for v in t.position_base_m],
                     "axis_base": [round(float(v), 6) for v in t.axis_base],
                 })
-                voc_objects.append((t, crowd))
-            _voc_xml(name, cfg.width, cfg.height, voc_objects).write(
-                out / "Annotations" / f"{index:06d}.xml", encoding="utf-8", xml_declaration=False)
+            (out / "Annotations" / f"{index:06d}.xml").write_text(
+                truth_voc_xml(name, cfg.width, cfg.height, voc_objects), encoding="utf-8")
             frames.append({"file_name": name, "view": view, "pack_seed": cell.seed,
                            "T_base_camera": np.round(T, 9).tolist()})
             if progress is not None:
