@@ -38,6 +38,14 @@ views (30 % top, the rest 30-68 deg off the normal):
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed --data data/sim-steep-2400 \
         --init runs/ft640-mixed2k/best --out runs/ft640-steep --epochs 6 --no-aug-epochs 3 --threads 2
 
+Stage 6 (tried, not shipped), stage 4 fine-tuned the same way on the recordings of 30 simulated
+maps, the views the mapper itself takes (`map --sim --record` labels them; recording commands in the
+model card), validated on the recording of another pack:
+
+    .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed \
+        --data data/maprec/truth_200?? data/maprec/net_201?? --val-data data/maprec/net_21100 \
+        --init src/activescrew/models/yolox_nano_sim --out runs/ft640-maprec --epochs 6 --no-aug-epochs 3 --threads 2
+
 The recipe is the paper's (§3.2.2) through `activescrew train`, with the official YOLOX-nano
 augmentation (Mosaic scale 0.5-1.5, no MixUp) instead of the large models' (scale 0.1-2.0, MixUp):
 the screws in 640x480 views are 8-30 px, and a mosaic tile at scale 0.1 shrinks them below one
@@ -69,6 +77,8 @@ def main() -> None:
                                        f"{STAGE1_BEST})")
     parser.add_argument("--data", nargs="+", help="training folder(s) (default: data/sim-top or data/sim-mixed, by "
                                                   "--views)")
+    parser.add_argument("--val-data", default="data/sim-val-top",
+                        help="validation folder, for the best checkpoint (data/sim-val-top)")
     parser.add_argument("--epochs", type=int, default=24, help="total epochs of the run (24; with --resume: the new "
                                                                "total)")
     parser.add_argument("--no-aug-epochs", type=int, help="final epochs without augmentation (default 4 base, 6 ft640)")
@@ -96,12 +106,14 @@ def main() -> None:
         if not Path(folder).is_dir():
             hint = "" if args.data else " (make it with the `activescrew sim dataset` command in this file's docstring)"
             parser.error(f"training folder {folder} not found{hint}")
+    if not Path(args.val_data).is_dir():
+        parser.error(f"validation folder {args.val_data} not found")
     init = None if base else (args.init or STAGE1_BEST)
     if args.resume and not (Path(out) / "config.json").is_file():
         parser.error(f"--resume: {out} is not a run folder (no config.json); --out names the run")
     cfg = TrainConfig(
         data=data if len(data) > 1 else data[0],
-        val_data="data/sim-val-top",
+        val_data=args.val_data,
         model="yolox-nano",
         weights=init,
         out=out,
