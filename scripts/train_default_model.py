@@ -77,8 +77,8 @@ def main() -> None:
                                        f"{STAGE1_BEST})")
     parser.add_argument("--data", nargs="+", help="training folder(s) (default: data/sim-top or data/sim-mixed, by "
                                                   "--views)")
-    parser.add_argument("--val-data", default="data/sim-val-top",
-                        help="validation folder, for the best checkpoint (data/sim-val-top)")
+    parser.add_argument("--val-data", nargs="+", default=["data/sim-val-top"],
+                        help="validation folder(s), joined, for the best checkpoint (data/sim-val-top)")
     parser.add_argument("--epochs", type=int, default=24, help="total epochs of the run (24; with --resume: the new "
                                                                "total)")
     parser.add_argument("--no-aug-epochs", type=int, help="final epochs without augmentation (default 4 base, 6 ft640)")
@@ -106,14 +106,15 @@ def main() -> None:
         if not Path(folder).is_dir():
             hint = "" if args.data else " (make it with the `activescrew sim dataset` command in this file's docstring)"
             parser.error(f"training folder {folder} not found{hint}")
-    if not Path(args.val_data).is_dir():
-        parser.error(f"validation folder {args.val_data} not found")
+    for folder in args.val_data:
+        if not Path(folder).is_dir():
+            parser.error(f"validation folder {folder} not found")
     init = None if base else (args.init or STAGE1_BEST)
     if args.resume and not (Path(out) / "config.json").is_file():
         parser.error(f"--resume: {out} is not a run folder (no config.json); --out names the run")
     cfg = TrainConfig(
         data=data if len(data) > 1 else data[0],
-        val_data=args.val_data,
+        val_data=tuple(args.val_data) if len(args.val_data) > 1 else args.val_data[0],
         model="yolox-nano",
         weights=init,
         out=out,

@@ -204,6 +204,22 @@ def test_train_joins_several_data_folders(tmp_path: Path) -> None:
     assert state["iteration"] == 2
 
 
+def test_train_validates_on_several_folders_joined(tmp_path: Path) -> None:
+    from activescrew.cli import main
+
+    a = make_squares(tmp_path / "a", n=4, size=96)
+    c, d = make_squares(tmp_path / "c", n=2, size=96, seed=2), make_squares(tmp_path / "d", n=3, size=96, seed=3)
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(a), "--val-data", str(c), str(d), "--out", str(run), "--epochs", "1",
+                 "--batch", "4", "--img-size", "64", "--warmup-epochs", "0", "--no-aug-epochs", "0",
+                 "--multiscale-range", "0", "--device", TEST_DEVICE, "--precision", "fp32", "--no-progress"]) == 0
+    cfg = TrainConfig.load(run / "config.json")
+    assert cfg.val_data == (str(c), str(d)) and cfg.val_data_folders == [str(c), str(d)]
+    # all of --data is trained on, and both validation folders, whole, are evaluated
+    assert json.loads((run / "best.json").read_text())["images"] == {"train": 4, "val": 5}
+    assert TrainConfig(val_data=[str(c)]).val_data == str(c) and TrainConfig().val_data_folders == []
+
+
 @pytest.mark.slow
 def test_tiny_run_overfits(tmp_path: Path) -> None:
     data = make_squares(tmp_path / "data", n=4, size=128)

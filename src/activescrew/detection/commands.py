@@ -53,7 +53,8 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
     p("--data", nargs="+", metavar="DIR",
       help="dataset folder (LabelImg VOC, YOLO with data.yaml, COCO annotations.json or Roboflow COCO); several "
            "folders are joined, each split on its own, with the first's class names")
-    p("--val-data", help="separate validation folder (default: a seeded 9:1 split of --data)")
+    p("--val-data", nargs="+", metavar="DIR",
+      help="separate validation folder, or several, joined (default: a seeded 9:1 split of --data)")
     p("--format", choices=["voc", "yolo", "coco"], help="dataset format (default: detected)")
     p("--skip-bad", action="store_true", default=None, help="skip unreadable images / unknown classes")
     p("--model", help=f"YOLOX variant (default {d.model})")
@@ -92,6 +93,8 @@ def run_train(args: argparse.Namespace) -> int:
     given = {field: getattr(args, flag) for flag, field in _TRAIN_FLAGS.items() if getattr(args, flag) is not None}
     if given.get("data"):
         given["data"] = data_value(given["data"])  # as TrainConfig keeps it, so --resume compares like with like
+    if given.get("val_data"):
+        given["val_data"] = data_value(given["val_data"])
     if args.no_ema:
         given["ema"] = False
     if args.cpu_kernels:

@@ -39,7 +39,8 @@ class TrainConfig:
     """Everything that defines a training run; saved as ``config.json`` in the run folder."""
 
     data: str | tuple[str, ...] = ""  # dataset folder (VOC/LabelImg, YOLO or COCO layout), or several, joined
-    val_data: str | None = None  # separate validation folder; then all of ``data`` is trained on
+    val_data: str | tuple[str, ...] | None = None  # separate validation folder(s), joined; then all of ``data``
+    # is trained on
     format: str | None = None  # "voc" | "yolo" | "coco"; None = detected from the folder
     skip_bad: bool = False  # skip unreadable images / unknown classes with a warning instead of failing
     model: str = "yolox-nano"  # YOLOX variant (the paper trains tiny, s and m)
@@ -84,6 +85,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", data_value(self.data))
+        if self.val_data is not None and not isinstance(self.val_data, str):
+            object.__setattr__(self, "val_data", data_value(self.val_data) if self.val_data else None)
         if self.img_size % 32 or self.img_size <= 0:
             raise ValueError(f"img_size must be a positive multiple of 32, got {self.img_size}")
         if self.box_loss not in ("iou", "giou", "diou", "ciou", "logpolar"):
@@ -99,6 +102,13 @@ class TrainConfig:
     def data_folders(self) -> list[str]:
         """``data`` as a list of folders."""
         return [self.data] if isinstance(self.data, str) else list(self.data)
+
+    @property
+    def val_data_folders(self) -> list[str]:
+        """``val_data`` as a list of folders (empty: a seeded split of ``data``)."""
+        if not self.val_data:
+            return []
+        return [self.val_data] if isinstance(self.val_data, str) else list(self.val_data)
 
     @property
     def lr(self) -> float:

@@ -36,7 +36,6 @@ from activescrew.detection.data.dataset import (
     EvalDataset,
     TrainDataset,
     collate,
-    load_dataset,
     load_datasets,
     samples_to_coco,
 )
@@ -401,9 +400,9 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
     data, formats = load_datasets(cfg.data_folders, cfg.format, cfg.skip_bad,  # type: ignore[arg-type]
                                   val_fraction=cfg.val_fraction, seed=cfg.seed)
     names = data.class_names
-    if cfg.val_data:
-        val = load_dataset(cfg.val_data, cfg.format, cfg.skip_bad, class_names=names,  # type: ignore[arg-type]
-                           val_fraction=cfg.val_fraction, seed=cfg.seed)
+    if cfg.val_data_folders:
+        val, _ = load_datasets(cfg.val_data_folders, cfg.format, cfg.skip_bad,  # type: ignore[arg-type]
+                               class_names=names, val_fraction=cfg.val_fraction, seed=cfg.seed)
         data.train, data.val = data.train + data.val, val.train + val.val
     if not data.val:
         raise AnnotationError(f"{', '.join(cfg.data_folders)}: need at least 2 images to split into train/val, found "
@@ -441,7 +440,8 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, stop_after_epoch: 
     writer = _tensorboard(run) if is_main else None
     meta_base = {"class_names": names, "input_size": [cfg.img_size, cfg.img_size], "channel_order": channel_order,
                  "train_config": json.loads(cfg.to_json()),
-                 "dataset_format": data.format if len(set(formats)) == 1 else "+".join(formats)}
+                 "dataset_format": data.format if len(set(formats)) == 1 else "+".join(formats),
+                 "images": {"train": len(data.train), "val": len(data.val)}}
     from activescrew.detection.checkpoint import save_checkpoint
 
     metrics: dict[str, Any] = {}
