@@ -46,6 +46,15 @@ model card), validated on the recording of another pack:
         --data data/maprec/truth_200?? data/maprec/net_201?? --val-data data/maprec/net_21100 \
         --init src/activescrew/models/yolox_nano_sim --out runs/ft640-maprec --epochs 6 --no-aug-epochs 3 --threads 2
 
+Stage 7 (the best candidate, not yet shipped: see the model card), stage 6 with 1 000 new mixed views
+beside the recordings:
+
+    .venv/bin/activescrew sim dataset --out data/sim-mixed-1k --images 1000 --seed 600 --views mixed
+    .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed \
+        --data data/sim-mixed-1k data/maprec/truth_200?? data/maprec/net_201?? --val-data data/maprec/net_21100 \
+        --init src/activescrew/models/yolox_nano_sim --out runs/ft640-maprec-mixed --epochs 6 --no-aug-epochs 3 \
+        --threads 2
+
 The recipe is the paper's (§3.2.2) through `activescrew train`, with the official YOLOX-nano
 augmentation (Mosaic scale 0.5-1.5, no MixUp) instead of the large models' (scale 0.1-2.0, MixUp):
 the screws in 640x480 views are 8-30 px, and a mosaic tile at scale 0.1 shrinks them below one
