@@ -74,6 +74,7 @@ from activescrew.detection.engine.config import AugmentConfig, TrainConfig
 from activescrew.detection.engine.trainer import train
 
 DATA = {"top": "data/sim-top", "mixed": "data/sim-mixed"}
+VAL_DATA = "data/sim-val-top"
 STAGE1_BEST = "runs/nano-sim-top/best"
 
 
@@ -86,7 +87,7 @@ def main() -> None:
                                        f"{STAGE1_BEST})")
     parser.add_argument("--data", nargs="+", help="training folder(s) (default: data/sim-top or data/sim-mixed, by "
                                                   "--views)")
-    parser.add_argument("--val-data", nargs="+", default=["data/sim-val-top"],
+    parser.add_argument("--val-data", nargs="+", default=[VAL_DATA],
                         help="validation folder(s), joined, for the best checkpoint (data/sim-val-top)")
     parser.add_argument("--epochs", type=int, default=24, help="total epochs of the run (24; with --resume: the new "
                                                                "total)")
@@ -111,19 +112,19 @@ def main() -> None:
         parser.error(f"--stop-after-epoch must be in 1..--epochs ({args.epochs}), got {args.stop_after_epoch}")
     out = args.out or ("runs/nano-sim-top" if base else f"runs/ft640-{args.views}")
     data = tuple(args.data) if args.data else (DATA[args.views],)
-    for folder in data:
-        if not Path(folder).is_dir():
-            hint = "" if args.data else " (make it with the `activescrew sim dataset` command in this file's docstring)"
-            parser.error(f"training folder {folder} not found{hint}")
-    for folder in args.val_data:
-        if not Path(folder).is_dir():
-            parser.error(f"validation folder {folder} not found")
+    val_data = tuple(args.val_data)
+    hint = " (make it with the `activescrew sim dataset` command in this file's docstring)"
+    checks = (("training", data, not args.data), ("validation", val_data, val_data == (VAL_DATA,)))
+    for what, folders, defaulted in checks:
+        for folder in folders:
+            if not Path(folder).is_dir():
+                parser.error(f"{what} folder {folder} not found{hint if defaulted else ''}")
     init = None if base else (args.init or STAGE1_BEST)
     if args.resume and not (Path(out) / "config.json").is_file():
         parser.error(f"--resume: {out} is not a run folder (no config.json); --out names the run")
     cfg = TrainConfig(
-        data=data if len(data) > 1 else data[0],
-        val_data=tuple(args.val_data) if len(args.val_data) > 1 else args.val_data[0],
+        data=data,  # TrainConfig keeps one folder as a string
+        val_data=val_data,
         model="yolox-nano",
         weights=init,
         out=out,

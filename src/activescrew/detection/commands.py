@@ -91,10 +91,9 @@ def run_train(args: argparse.Namespace) -> int:
     from activescrew.detection.engine.trainer import train
 
     given = {field: getattr(args, flag) for flag, field in _TRAIN_FLAGS.items() if getattr(args, flag) is not None}
-    if given.get("data"):
-        given["data"] = data_value(given["data"])  # as TrainConfig keeps it, so --resume compares like with like
-    if given.get("val_data"):
-        given["val_data"] = data_value(given["val_data"])
+    for key in ("data", "val_data"):  # as TrainConfig keeps them, so --resume compares like with like
+        if given.get(key):
+            given[key] = data_value(given[key])
     if args.no_ema:
         given["ema"] = False
     if args.cpu_kernels:

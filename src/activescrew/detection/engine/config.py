@@ -34,6 +34,12 @@ def data_value(data: str | Sequence[str]) -> str | tuple[str, ...]:
     return folders[0] if len(folders) == 1 else folders
 
 
+def _folders(value: str | tuple[str, ...] | None) -> list[str]:
+    if value is None:
+        return []
+    return [value] if isinstance(value, str) else list(value)
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything that defines a training run; saved as ``config.json`` in the run folder."""
@@ -101,14 +107,12 @@ class TrainConfig:
     @property
     def data_folders(self) -> list[str]:
         """``data`` as a list of folders."""
-        return [self.data] if isinstance(self.data, str) else list(self.data)
+        return _folders(self.data)
 
     @property
     def val_data_folders(self) -> list[str]:
         """``val_data`` as a list of folders (empty: a seeded split of ``data``)."""
-        if not self.val_data:
-            return []
-        return [self.val_data] if isinstance(self.val_data, str) else list(self.val_data)
+        return _folders(self.val_data or None)
 
     @property
     def lr(self) -> float:
