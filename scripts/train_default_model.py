@@ -23,8 +23,8 @@ augmentation under a 48-epoch schedule, then 6 without augmentation at the final
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed --out runs/ft640-mixed-48 \
         --resume --epochs 34
 
-Stage 4 (the shipped checkpoint), stage 2's best fine-tuned for 6 more epochs (3 with augmentation,
-3 without) on 2 000 new mixed views:
+Stage 4 (shipped until stage 7, kept as src/activescrew/models/yolox_nano_sim_stage4), stage 2's best
+fine-tuned for 6 more epochs (3 with augmentation, 3 without) on 2 000 new mixed views:
 
     .venv/bin/activescrew sim dataset --out data/sim-mixed-2k --images 2000 --seed 300 --views mixed
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed --data data/sim-mixed-2k \
@@ -44,15 +44,15 @@ model card), validated on the recording of another pack:
 
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed \
         --data data/maprec/truth_200?? data/maprec/net_201?? --val-data data/maprec/net_21100 \
-        --init src/activescrew/models/yolox_nano_sim --out runs/ft640-maprec --epochs 6 --no-aug-epochs 3 --threads 2
+        --init src/activescrew/models/yolox_nano_sim_stage4 --out runs/ft640-maprec --epochs 6 --no-aug-epochs 3 --threads 2
 
-Stage 7 (the best candidate, not yet shipped: see the model card), stage 6 with 1 000 new mixed views
-beside the recordings:
+Stage 7 (the shipped checkpoint: see the model card), stage 6 with 1 000 new mixed views beside the
+recordings:
 
     .venv/bin/activescrew sim dataset --out data/sim-mixed-1k --images 1000 --seed 600 --views mixed
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed \
         --data data/sim-mixed-1k data/maprec/truth_200?? data/maprec/net_201?? --val-data data/maprec/net_21100 \
-        --init src/activescrew/models/yolox_nano_sim --out runs/ft640-maprec-mixed --epochs 6 --no-aug-epochs 3 \
+        --init src/activescrew/models/yolox_nano_sim_stage4 --out runs/ft640-maprec-mixed --epochs 6 --no-aug-epochs 3 \
         --threads 2
 
 The recipe is the paper's (§3.2.2) through `activescrew train`, with the official YOLOX-nano
