@@ -46,13 +46,23 @@ model card), validated on the recording of another pack:
         --data data/maprec/truth_200?? data/maprec/net_201?? --val-data data/maprec/net_21100 \
         --init src/activescrew/models/yolox_nano_sim_stage4 --out runs/ft640-maprec --epochs 6 --no-aug-epochs 3 --threads 2
 
-Stage 7 (the shipped checkpoint: see the model card), stage 6 with 1 000 new mixed views beside the
-recordings:
+Stage 7 (shipped before stage 8, kept as src/activescrew/models/yolox_nano_sim_stage7), stage 6 with
+1 000 new mixed views beside the recordings:
 
     .venv/bin/activescrew sim dataset --out data/sim-mixed-1k --images 1000 --seed 600 --views mixed
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed \
         --data data/sim-mixed-1k data/maprec/truth_200?? data/maprec/net_201?? --val-data data/maprec/net_21100 \
         --init src/activescrew/models/yolox_nano_sim_stage4 --out runs/ft640-maprec-mixed --epochs 6 --no-aug-epochs 3 \
+        --threads 2
+
+Stage 8 (the shipped checkpoint: see the model card), stage 7 fine-tuned the same way on data neither had
+seen: 30 more map recordings (15 with the truth double, 15 with stage 7; recording commands in the model
+card) and 1 000 new mixed views, validated on stage 7's recording of pack 21100:
+
+    .venv/bin/activescrew sim dataset --out data/sim-mixed-1k-800 --images 1000 --seed 800 --views mixed
+    .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed \
+        --data data/sim-mixed-1k-800 data/maprec/truth_203?? data/maprec/s7_202?? --val-data data/maprec/s7_21100 \
+        --init src/activescrew/models/yolox_nano_sim_stage7 --out runs/ft640-stage8 --epochs 6 --no-aug-epochs 3 \
         --threads 2
 
 The recipe is the paper's (§3.2.2) through `activescrew train`, with the official YOLOX-nano
