@@ -8,8 +8,16 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+# Property tests draw the same examples every run, so a run's outcome does not depend on chance (CI
+# lands only green runs). ACTIVESCREW_HYPOTHESIS=explore draws new examples each run to look for new
+# failures; fix what it finds and add the example as a plain test.
+settings.register_profile("reproducible", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile("explore" if os.environ.get("ACTIVESCREW_HYPOTHESIS") == "explore" else "reproducible")
 
 REPO = Path(__file__).resolve().parents[1]
 

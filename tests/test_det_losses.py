@@ -205,6 +205,16 @@ def test_ciou_zero_height_boxes_finite_and_other_pairs_unchanged() -> None:
     assert ordinary.grad is not None and torch.equal(pred.grad[3:], ordinary.grad)
 
 
+def test_ciou_near_zero_height_gives_finite_gradients() -> None:
+    # a height of 1.4e-36 px: w / h^2 overflows in torchvision's gradient (found by the property test below)
+    pred = t((0, 0, 1, 1.396167245660091e-36), (0, 0, 1, 1e-8)).requires_grad_(True)
+    gt = t((0, 0, 0, 1), (0, 0, 0, 1))
+    loss = box_loss(pred, gt, "ciou")
+    assert torch.isfinite(loss).all()
+    loss.sum().backward()
+    assert pred.grad is not None and torch.isfinite(pred.grad).all()
+
+
 @pytest.mark.parametrize("radial", ["log", "linear"])
 def test_logpolar_huge_coordinates_finite(radial: str) -> None:
     # x^2 + y^2 of a point beyond ~1.3e19 px overflows float32; CIoU stays finite there, so must LogPolar.

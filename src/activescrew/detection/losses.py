@@ -109,9 +109,10 @@ def box_loss(pred_xyxy: Tensor, target_xyxy: Tensor, kind: str = "logpolar", rad
         return distance_box_iou_loss(pred, target, reduction="none", eps=EPS)
     if kind == "ciou":
         # torchvision divides by the heights without an epsilon: a zero-height box gives a NaN gradient
-        # (and a NaN loss if it is also zero-width). Those pairs take the same formula with EPS added to
-        # the heights (`_aspect_term`); torchvision sees a stand-in for them, so all others are unchanged.
-        flat = ((pred[:, 3] - pred[:, 1]) == 0) | ((target[:, 3] - target[:, 1]) == 0)
+        # (and a NaN loss if it is also zero-width), and so does a height so small that w / h^2 overflows
+        # (1e-36 px). Pairs with a height below EPS take the same formula with EPS added to the heights
+        # (`_aspect_term`); torchvision sees a stand-in for them, so all others are unchanged.
+        flat = ((pred[:, 3] - pred[:, 1]) < EPS) | ((target[:, 3] - target[:, 1]) < EPS)
         unit = pred.new_tensor([0.0, 0.0, 1.0, 1.0])
         tv = complete_box_iou_loss(torch.where(flat[:, None], unit, pred), torch.where(flat[:, None], unit, target),
                                    reduction="none", eps=EPS)
