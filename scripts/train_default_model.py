@@ -44,7 +44,8 @@ model card), validated on the recording of another pack:
 
     .venv/bin/python scripts/train_default_model.py --stage ft640 --views mixed \
         --data data/maprec/truth_200?? data/maprec/net_201?? --val-data data/maprec/net_21100 \
-        --init src/activescrew/models/yolox_nano_sim_stage4 --out runs/ft640-maprec --epochs 6 --no-aug-epochs 3 --threads 2
+        --init src/activescrew/models/yolox_nano_sim_stage4 --out runs/ft640-maprec --epochs 6 --no-aug-epochs 3 \
+        --threads 2
 
 Stage 7 (shipped before stage 8, kept as src/activescrew/models/yolox_nano_sim_stage7), stage 6 with
 1 000 new mixed views beside the recordings:
