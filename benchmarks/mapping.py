@@ -30,7 +30,7 @@ TARGETS = {"recall": 0.99, "precision": 0.99, "median_position_error_mm": 1.5, "
 def run_pack(
     seed: int, weights: str | None, conf: float, look_past_views: int, refiner: Any, flip_tta: bool = False,
     box_from_view: bool = False, occluded_box_fit: bool = True, plane_behind: bool = True,
-    confirm_views: int | None = None, verifier: Any = None,
+    confirm_views: int | None = None, verifier: Any = None, gap_views: int | None = None,
 ) -> dict[str, Any]:
     from activescrew.mapping.confirm import ConfirmConfig
     from activescrew.mapping.scan import MapConfig
@@ -38,7 +38,10 @@ def run_pack(
     from activescrew.sim import SimCell
 
     t0 = time.perf_counter()
+    from activescrew.mapping.pattern import PatternConfig
+
     confirm = ConfirmConfig() if confirm_views is None else ConfirmConfig(views=confirm_views)
+    pattern = PatternConfig() if gap_views is None else PatternConfig(views=gap_views)
     with SimCell(seed) as cell:
         if weights:
             from activescrew.active.commands import load_detector
@@ -62,7 +65,7 @@ def run_pack(
         result, truth = map_simulated_pack(
             cell, detector, MapConfig(look_past_views=look_past_views, occluded_box_fit=occluded_box_fit,
                                      plane_behind=plane_behind,
-                                     confirm=confirm),
+                                     confirm=confirm, pattern=pattern),
             box_refiner=refiner, patches=patches,
         )
         wall_s = time.perf_counter() - t0
@@ -137,6 +140,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-plane-behind", action="store_true",
                         help="keep the first background plane where the head's depth lies under it (map "
                              "default: such heads are placed on a plane fitted behind it)")
+    gap_default = MapConfig().pattern.views
+    parser.add_argument("--gap-views", type=int, default=gap_default,
+                        help=f"at most this many views at gaps in the screw patterns ({gap_default}, the map "
+                             "default; 0 = off)")
     confirm_default = MapConfig().confirm.views
     parser.add_argument("--confirm-views", type=int, default=confirm_default, metavar="N",
                         help=f"at most N closer views of sightings too weak for the map ({confirm_default}, the "
@@ -156,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--conf must be in [0, 1], got {args.conf}")
     if args.confirm_views < 0:
         parser.error(f"--confirm-views must be >= 0, got {args.confirm_views}")
+    if args.gap_views < 0:
+        parser.error(f"--gap-views must be >= 0, got {args.gap_views}")
     if args.threads is not None and args.threads < 1:
         parser.error(f"--threads must be at least 1, got {args.threads}")
     import torch
@@ -183,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         row = run_pack(
             args.first_seed + i, args.weights, args.conf, args.look_past_views, refiner, args.flip_tta,
             args.pack_box_from_view, not args.no_occluded_box_fit, not args.no_plane_behind, args.confirm_views,
-            verifier,
+            verifier, args.gap_views,
         )
         rows.append(row)
         print(
@@ -260,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     loops = sum(r["cycle"]["active_loops"] for r in rows)
     print(
         f"\n{views / len(rows):.1f} captures ({sum(r['cycle']['look_past_views'] for r in rows) / len(rows):.1f} "
-        f"look-past, {sum(r['cycle']['confirmation_views'] for r in rows) / len(rows):.1f} confirmation) and "
+        f"look-past, {sum(r['cycle']['gap_views'] for r in rows) / len(rows):.1f} pattern-gap, "
+        f"{sum(r['cycle']['confirmation_views'] for r in rows) / len(rows):.1f} confirmation) and "
         f"{loops / len(rows):.1f} active-loop runs per pack; "
         f"{sum(r['skipped_viewpoints'] for r in rows)} scan viewpoints skipped in all"
     )
@@ -270,6 +280,7 @@ def main(argv: list[str] | None = None) -> int:
                         "packages": packages,
                         "occluded_box_fit": not args.no_occluded_box_fit,
                         "plane_behind": not args.no_plane_behind, "confirm_views": args.confirm_views,
+                        "gap_views": args.gap_views,
                         "verifier": verifier_label,
                         "rows": rows, "summary": summary}, indent=1)
         )

@@ -134,7 +134,7 @@ def test_the_mapper_takes_a_closer_view_of_a_weak_sighting_and_not_of_a_missed_o
     # a sighting that three views should have detected and did not gets no confirmation view
     missed = _screw(p, [obs(p, 0, tilt=60.0, azimuth=45.0, score=0.4)], misses=3)
 
-    def fused(observations, cfg, views=None):  # the map without its rules has it; the map does not
+    def fused(observations, cfg, views=None, excused=()):  # the map without its rules has it; the map does not
         return [missed] if cfg.min_confidence == 0.0 else []
 
     with pytest.MonkeyPatch.context() as patch:

@@ -275,6 +275,20 @@ def test_a_neighbours_detection_does_not_excuse_a_miss():
     assert len(seen_with(0.018, FusionConfig(miss_radius_m=0.025))) == 1  # the 25 mm radius excused them
 
 
+def test_a_detection_kept_out_of_the_map_still_excuses_its_view_of_a_miss():
+    p = np.array([0.5, 0.0, 0.1])
+    surface = views_measuring(p, 0.0)  # five views from above showing the surface where the head would be
+    off = FusionConfig(miss_exempt_min_views=0)
+    sightings = [obs(p, 0, tilt=10, score=0.95), obs(p, 6, tilt=40, score=0.9)]
+    assert fuse(sightings, off, views=surface) == []  # five misses against two views
+    excused = [(v.view_id, p + [0.002, 0.0, 0.0]) for v in surface]
+    kept = fuse(sightings, off, views=surface, excused=excused)
+    assert len(kept) == 1 and kept[0].misses == 0 and kept[0].views == 2  # excused, not counted as views
+    assert np.allclose(kept[0].position_base_m, p)
+    far = [(v.view_id, p + [0.05, 0.0, 0.0]) for v in surface]  # detections elsewhere excuse nothing
+    assert fuse(sightings, off, views=surface, excused=far) == []
+
+
 def unreliable(point, view_id, tilt):
     return Observation(**{**obs(point, view_id, tilt=tilt).__dict__, "truncated": True})
 

@@ -92,6 +92,35 @@ def test_negative_confirm_views_is_refused():
         main(["map", "--sim", "--truth-detector", "--confirm-views", "-2"])
 
 
+def test_pattern_gap_views_find_the_cover_screws_a_busbar_rests_on():
+    from activescrew.active.truth import SimTruthDetector
+    from activescrew.detection.refiner import BoxRefiner
+    from activescrew.mapping.scan import MapConfig
+    from activescrew.mapping.simulation import map_simulated_pack
+    from activescrew.models import DEFAULT_BOX_REFINER
+    from activescrew.sim import SimCell
+
+    # pack 10004: a busbar rests on cover screws 34 and 39, which show only from 60-65 deg off their axis
+    # at one azimuth; the scan and the look-past views never see them. Their covers' other screws predict
+    # them, and one gap view sees both
+    with SimCell(10004) as cell:
+        result, truth = map_simulated_pack(
+            cell, SimTruthDetector(cell), MapConfig(), box_refiner=BoxRefiner.from_checkpoint(DEFAULT_BOX_REFINER)
+        )
+        hidden = [cell.screws[j].position_base_m for j in (34, 39)]
+    assert result.gap_views >= 1 and result.motion_s["gap"] > 0
+    for p in hidden:
+        assert min(np.linalg.norm(s.position_base_m - p) for s in result.screws) < 0.005
+        sources = {o.source for o in result.observations if np.linalg.norm(o.position_base_m - p) < 0.005}
+        assert sources == {"gap"}
+    assert truth["precision"] == 1.0
+
+
+def test_negative_gap_views_is_refused():
+    with pytest.raises(SystemExit, match="gap-views must be >= 0, got -1"):
+        main(["map", "--sim", "--truth-detector", "--gap-views", "-1"])
+
+
 def test_screws_under_a_busbar_are_out_of_sight_and_scored_apart():
     from activescrew.mapping.simulation import score_map, screws_in_sight
     from activescrew.sim import SimCell

@@ -41,6 +41,11 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
                         help="after the scan, at most N views past cables and busbars at surface parts no view "
                              f"has seen (default {look_past_default}; 0 = off, a shorter cycle; "
                              "docs/mapping.md has what they gain and cost)")
+    gap_default = MapConfig().pattern.views
+    parser.add_argument("--gap-views", type=int, default=gap_default, metavar="N",
+                        help="after the look-past views, at most N views at gaps in the screw patterns (three "
+                             "screws on one plane at a right angle predict a fourth that the map lacks), each "
+                             f"from the side the captured depth leaves most open (default {gap_default}; 0 = off)")
     parser.add_argument("--no-occluded-box-fit", action="store_true",
                         help="place every head by its box centre, also where a part in front cuts the box short "
                              "(default: such heads are placed by the box edges left uncut)")
@@ -194,8 +199,9 @@ def _summary(result: Any, truth: dict[str, Any] | None, label: str) -> None:
     rows = [
         ("screws mapped", len(result.screws)),
         (
-            "views (scan / look-past / confirmation)",
-            f"{cycle['views']} ({cycle['scan_views']} / {cycle['look_past_views']} / {cycle['confirmation_views']})",
+            "views (scan / look-past / pattern-gap / confirmation)",
+            f"{cycle['views']} ({cycle['scan_views']} / {cycle['look_past_views']} / {cycle['gap_views']} / "
+            f"{cycle['confirmation_views']})",
         ),
         ("active loops (converged)", f"{cycle['active_loops']} ({cycle['converged_loops']})"),
         ("flagged for revisit / still unaligned", f"{cycle['flagged_for_revisit']} / {cycle['unresolved']}"),
@@ -231,6 +237,8 @@ def run_map(args: argparse.Namespace) -> int:
         raise SystemExit(f"--look-past-views must be >= 0, got {args.look_past_views}")
     if args.confirm_views < 0:
         raise SystemExit(f"--confirm-views must be >= 0, got {args.confirm_views}")
+    if args.gap_views < 0:
+        raise SystemExit(f"--gap-views must be >= 0, got {args.gap_views}")
     if args.plan_only and args.record:
         raise SystemExit("--record: --plan-only captures no views to record")
     config = MapConfig(
@@ -239,6 +247,7 @@ def run_map(args: argparse.Namespace) -> int:
         occluded_box_fit=not args.no_occluded_box_fit,
         plane_behind=not args.no_plane_behind,
         confirm=replace(MapConfig().confirm, views=args.confirm_views),
+        pattern=replace(MapConfig().pattern, views=args.gap_views),
     )
     config = replace(config, loop=replace(config.loop, refine_boxes=not args.no_box_refinement))
     if args.sim:

@@ -505,8 +505,11 @@ def fuse(
     observations: list[Observation],
     config: FusionConfig | None = None,
     views: list[ViewRecord] | None = None,
+    excused: Sequence[tuple[int, FloatArray]] = (),
 ) -> list[FusedScrew]:
     """Unique screws from all observations; ``views`` adds negative evidence to the confidence.
+    ``excused`` (view id, position in the base frame, m) are detections kept out of the map that still
+    count as "that view detected something here" (no miss).
 
     Observations up to ``max_view_angle_deg`` are fused; then screws that only steeper observations (up
     to ``steep_only_max_view_angle_deg``) saw whole (the others' boxes, if any, all unreliable) are added
@@ -515,13 +518,13 @@ def fuse(
     cfg = config or FusionConfig()
     if cfg.use_verifier:
         observations = verified_observations(observations, cfg.verified_min_score)
-    screws = _fuse_up_to(observations, cfg, views)
+    screws = _fuse_up_to(observations, cfg, views, excused)
     if cfg.steep_only_max_view_angle_deg <= cfg.max_view_angle_deg:
         return screws
     steep_cfg = replace(cfg, max_view_angle_deg=cfg.steep_only_max_view_angle_deg)
     return screws + [
         s
-        for s in _fuse_up_to(observations, steep_cfg, views)
+        for s in _fuse_up_to(observations, steep_cfg, views, excused)
         if _seen_well_only_steeply(s, cfg.max_view_angle_deg)
         and all(float(np.linalg.norm(s.position_base_m - k.position_base_m)) > cfg.associate_radius_m for k in screws)
     ]
@@ -553,7 +556,10 @@ def _seen_well_only_steeply(screw: FusedScrew, max_view_angle_deg: float) -> boo
 
 
 def _fuse_up_to(
-    observations: list[Observation], cfg: FusionConfig, views: list[ViewRecord] | None
+    observations: list[Observation],
+    cfg: FusionConfig,
+    views: list[ViewRecord] | None,
+    excused: Sequence[tuple[int, FloatArray]] = (),
 ) -> list[FusedScrew]:
     """``fuse`` over the observations seen within ``cfg.max_view_angle_deg``."""
     observations = [o for o in observations if o.view_angle_deg <= cfg.max_view_angle_deg]
@@ -561,6 +567,8 @@ def _fuse_up_to(
     per_view: dict[int, list[FloatArray]] = {}
     for o in observations:
         per_view.setdefault(o.view_id, []).append(np.asarray(o.position_base_m, dtype=float))
+    for view_id, position in excused:
+        per_view.setdefault(view_id, []).append(np.asarray(position, dtype=float))
     detected_near = {k: np.array(v) for k, v in per_view.items()}
     geometry = _ViewGeometry(views or [])
     for group in associate(observations, cfg):

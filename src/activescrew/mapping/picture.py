@@ -90,6 +90,7 @@ def draw_map(
     for phase, colour, label in (
         ("scan", "tab:gray", "scan views"),
         ("look_past", "tab:purple", "look-past views"),
+        ("gap", "tab:olive", "pattern-gap views"),
         ("confirm", "tab:brown", "confirmation views"),
     ):
         views = [np.array(v["T_ref_camera"])[:3, 3] * 1000 for v in result.views if v["phase"] == phase]

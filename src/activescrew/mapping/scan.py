@@ -62,11 +62,20 @@ from activescrew.mapping.coverage import (
     SurfaceSamples,
     mark_detected,
     next_look_past_view,
+    occluder_cloud,
     sample_surfaces,
     update_coverage,
 )
 from activescrew.mapping.fusion import FusedScrew, FusionConfig, Observation, ViewRecord, fuse
 from activescrew.mapping.order import cost_matrix, path_cost, plan_order
+from activescrew.mapping.pattern import (
+    PatternConfig,
+    gap_view,
+    looks_hidden,
+    one_surface,
+    pattern_gaps,
+    supported,
+)
 from activescrew.mapping.plan import Reachable, ScanConfig, ScanPlan, ik_reachability, lowest_z_m, reachable_roll
 from activescrew.perception.segment import SegmentationError
 from activescrew.sim import ur10e
@@ -74,7 +83,7 @@ from activescrew.sim import ur10e
 FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
-PHASES = ("scan", "align", "revisit", "look_past", "confirm")
+PHASES = ("scan", "align", "revisit", "look_past", "gap", "confirm")
 
 
 @dataclass(frozen=True)
@@ -93,6 +102,7 @@ class MapConfig:
     least_turn_roll: bool = True
     look_past_views: int = 10  # at most this many views past occluders at surface parts still hidden (0: off)
     coverage: CoverageConfig = field(default_factory=CoverageConfig)  # what counts as hidden; look-past views
+    pattern: PatternConfig = field(default_factory=PatternConfig)  # views at gaps in the screw patterns
     confirm: ConfirmConfig = field(default_factory=ConfirmConfig)  # closer second looks at weak sightings
     max_alignments: int = 300  # active-loop runs at most (scan and revisits together)
     border_px: float = 2.0  # boxes this close to the image border are truncated (weighted down), px
@@ -245,6 +255,7 @@ class MapResult:
     # why the run stopped before its end (an arm or camera fault, Ctrl-C); None when it ran to the end.
     # A stopped run's map holds what was seen until then
     stopped: str | None = None
+    gap_views: int = 0  # views at gaps in the screw patterns, after the look-past views
 
     @property
     def cycle_time_s(self) -> float:
@@ -266,6 +277,7 @@ class MapResult:
             "converged_loops": sum(r["outcome"] == "converged" for r in self.loops),
             "flagged_for_revisit": self.flagged_for_revisit,
             "look_past_views": self.look_past_views,
+            "gap_views": self.gap_views,
             "confirmation_views": self.confirmation_views,
             "unresolved": len(self.unresolved),
             "tool_path_m": round(self.tool_path_m, 4),
@@ -300,6 +312,7 @@ class _RunProgress:
     skipped: list[str] = field(default_factory=list)  # viewpoints not visited and why
     flagged: int = 0  # screws seen only obliquely after the scan
     look_past: int = 0  # look-past views taken
+    gap: int = 0  # views taken at pattern gaps
     confirm: int = 0  # confirmation views taken
 
 
@@ -333,6 +346,9 @@ class PackMapper:
         self.change_base = change_base
         self.progress = progress or (lambda message: log.info("%s", message))
         self.observations: list[Observation] = []
+        # detections of pattern-gap views away from every gap: kept out of the map (the map has those screws
+        # from other views), they still count as detections there for the misses (view id, position)
+        self.set_aside: list[tuple[int, FloatArray]] = []
         self.view_records: list[ViewRecord] = []
         self.views: list[dict[str, Any]] = []
         self.loops: list[dict[str, Any]] = []
@@ -405,6 +421,8 @@ class PackMapper:
                 self._align(s, "revisit")
         if cfg.look_past_views > 0:
             self._look_past(progress)
+        if cfg.pattern.views > 0:
+            self._pattern_gaps(progress)
         if cfg.confirm.views > 0:
             self._confirm(progress)
 
@@ -446,6 +464,7 @@ class PackMapper:
             tool_path_m=length,
             tool_path_cost=path_cost(order, cost) if len(screws) else 0.0,
             stopped=stopped,
+            gap_views=progress.gap,
         )
 
     # --- steps -------------------------------------------------------------------------------
@@ -496,6 +515,69 @@ class PackMapper:
             self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
         return progress.look_past
 
+    def _pattern_gaps(self, progress: _RunProgress | None = None) -> int:
+        """One view at each gap in the map's screw patterns (``pattern.pattern_gaps``) that the captured
+        depth supports, nearest first; returns how many were taken (also counted in ``progress.gap``).
+        New screws in those views get the active loop like those of a scan view."""
+        cfg = self.config
+        progress = progress or _RunProgress()
+        t0 = time.perf_counter()
+        screws = self._fuse()
+        positions = np.array([s.position_base_m for s in screws]).reshape(-1, 3)
+        axes = np.array([s.axis_base for s in screws]).reshape(-1, 3)
+        cloud = occluder_cloud(self.view_records, cfg.coverage.cloud_voxel_m)
+        gaps = [g for g in pattern_gaps(positions, axes, [s.class_name for s in screws], cfg.pattern)
+                if supported(g, cloud, cfg.pattern) and looks_hidden(g, cloud, cfg.pattern)
+                and one_surface(g, positions, cloud, cfg.pattern)]
+        here = transform_points(self.T_ref_base, self.meter.camera_pose()[:3, 3])
+        gaps.sort(key=lambda g: float(np.linalg.norm(g.position_m - here)))
+        floor_z = self._floor_z()
+        intrinsics = self.view_records[0].intrinsics if self.view_records else None
+        first_new = len(self.observations)
+        self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
+        for gap in gaps:
+            if progress.gap >= cfg.pattern.views or intrinsics is None:
+                break
+            t0 = time.perf_counter()
+            if any(np.linalg.norm(o.position_base_m - gap.position_m) <= cfg.pattern.gap_radius_m
+                   for o in self.observations[first_new:]):
+                continue  # a gap view since has seen something there
+            choice = gap_view(
+                gap, cloud, intrinsics, self.reachable, cfg.pattern, cfg.scan, self.T_ref_base, floor_z,
+                self.limits.min_standoff_m, cfg.coverage,
+            )
+            self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
+            if choice is None:
+                log.info("pattern gap at %s: no open view in reach", np.round(gap.position_m, 3))
+                continue
+            view_id = self._take_view(choice[0], "gap", "pattern-gap view")
+            if view_id is None:
+                continue
+            self._set_aside_away_from(view_id, [g.position_m for g in gaps])
+            progress.gap += 1
+            self.progress(
+                f"pattern-gap view {progress.gap}: {self.views[-1]['detections']} detections "
+                f"(predicted {100 * choice[1]:.0f} % of the gap in sight)"
+            )
+            self._align_pending(view_id)
+            t0 = time.perf_counter()
+            cloud = occluder_cloud(self.view_records, cfg.coverage.cloud_voxel_m)
+            self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
+        return progress.gap
+
+    def _set_aside_away_from(self, view_id: int, gaps_m: list[FloatArray]) -> None:
+        """Keep view ``view_id``'s observations within ``pattern.keep_radius_m`` of a gap (m, reference
+        frame); set the others aside. A gap view looks past a bar at a gap, and from there it often sees
+        other heads under that bar from above, placed on the bar's top."""
+        radius = self.config.pattern.keep_radius_m
+        kept: list[Observation] = []
+        for o in self.observations:
+            if o.view_id == view_id and all(np.linalg.norm(o.position_base_m - g) > radius for g in gaps_m):
+                self.set_aside.append((view_id, np.asarray(o.position_base_m, dtype=float)))
+            else:
+                kept.append(o)
+        self.observations = kept
+
     def _confirm(self, progress: _RunProgress | None = None) -> int:
         """Closer views of the sightings the final map would drop (``confirm.confirmation_candidates``),
         nearest first; returns how many were taken (also counted in ``progress.confirm``)."""
@@ -507,6 +589,7 @@ class PackMapper:
             replace(cfg.fusion, min_confidence=0.0, min_views_all_unreliable=1, weak_mean_score=0.0,
                     use_verifier=cfg.fusion.use_verifier and not cfg.confirm.unverified_candidates),
             self.view_records,
+            self.set_aside,
         )
         candidates = self._nearest_first(confirmation_candidates(unfiltered, self._fuse(), cfg.confirm))
         floor_z = self._floor_z()
@@ -796,7 +879,7 @@ class PackMapper:
     def _fuse(self, negative_evidence: bool = True) -> list[FusedScrew]:
         t0 = time.perf_counter()
         if negative_evidence:
-            screws = fuse(self.observations, self.config.fusion, self.view_records)
+            screws = fuse(self.observations, self.config.fusion, self.view_records, self.set_aside)
         else:
             # while scanning, keep single unreliable and weak sightings: they are what alignments and revisits are
             # for; steep-only sightings are not (their aligned views see nothing: the part beside them is in the way).
