@@ -50,10 +50,11 @@ class PatternConfig:
     # surface without a screw, m
     occluder_min_m: float = 0.003
     # the rectangle's inside must be one surface: of the points on a grid inside it that the captured
-    # depth covers, at least this share has depth on the plane of the heads' bases (a head's height
-    # below their tops, ``surface_depth_m``) or above it (parts over the surface), -
+    # depth covers (a point within interior_radius_m across the axis), at least this share has depth no
+    # lower than surface_below_m under the heads' tops (the plane of their bases, or parts over it), -
     min_interior_on_plane: float = 0.6
-    surface_depth_m: tuple[float, float] = (-0.009, 0.002)  # ...that plane: this far along the axis from the tops, m
+    surface_below_m: float = 0.009  # ...that plane: at most this far under the tops along the axis, m
+    interior_radius_m: float = 0.008  # ...and the grid point's reach across the axis, m
     disc_radius_m: float = 0.006  # the view is scored on points of a head this wide at the gap, m
     min_visible: float = 0.25  # the chosen view must see at least this share of them, -
     tilts_deg: tuple[float, ...] = (0.0, 25.0, 40.0, 50.0, 60.0, 65.0)  # view directions off the axis, deg
@@ -155,9 +156,7 @@ def supported(gap: PatternGap, cloud_m: FloatArray, cfg: PatternConfig) -> bool:
     surface it would stand on, or a part above it."""
     if not len(cloud_m):
         return False
-    d = np.asarray(cloud_m, dtype=float) - gap.position_m  # [M, 3]
-    along = d @ gap.axis
-    across = np.linalg.norm(d - along[:, None] * gap.axis, axis=1)
+    along, across = _along_across(cloud_m, gap.position_m, gap.axis)
     return bool(np.any((across <= cfg.support_radius_m) & (along <= cfg.support_above_m)
                        & (along >= -cfg.support_below_m)))
 
@@ -190,16 +189,16 @@ def one_surface(gap: PatternGap, positions_m: FloatArray, cloud_m: FloatArray, c
     grid = np.linspace(0.15, 0.85, 5)
     pts = np.array([p[j] + u * a + v * b for u in grid for v in grid])  # [25, 3] at the heads' tops
     lo, hi = pts.min(axis=0) - 0.05, pts.max(axis=0) + 0.05
-    box = np.all((cloud_m >= lo) & (cloud_m <= hi), axis=1) if len(cloud_m) else np.zeros(0, bool)
-    near_cloud = np.asarray(cloud_m)[box]
+    cloud = np.asarray(cloud_m, dtype=float).reshape(-1, 3)
+    near_cloud = cloud[np.all((cloud >= lo) & (cloud <= hi), axis=1)]
     known = on = 0
     for x in pts:
         along, across = _along_across(near_cloud, x, gap.axis)
-        close = across <= 0.008
+        close = across <= cfg.interior_radius_m
         if not close.any():
             continue
         known += 1
-        on += bool(np.any(close & (along >= cfg.surface_depth_m[0])))
+        on += bool(np.any(close & (along >= -cfg.surface_below_m)))
     return known > 0 and on >= cfg.min_interior_on_plane * known
 
 
@@ -252,9 +251,8 @@ def gap_view(
     head = _head_points(gap, cfg.disc_radius_m)  # [29, 3]
     normals = np.broadcast_to(gap.axis, head.shape)
     reach = cfg.ray_span_m[1] + cfg.disc_radius_m
-    near_cloud = (
-        cloud_m[np.linalg.norm(cloud_m - gap.position_m, axis=1) < reach] if len(cloud_m) else np.zeros((0, 3))
-    )
+    cloud = np.asarray(cloud_m, dtype=float).reshape(-1, 3)
+    near_cloud = cloud[np.linalg.norm(cloud - gap.position_m, axis=1) < reach]
     e1 = np.cross(gap.axis, [0.0, 0.0, 1.0] if abs(gap.axis[2]) < 0.9 else [1.0, 0.0, 0.0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(gap.axis, e1)

@@ -521,6 +521,8 @@ class PackMapper:
         New screws in those views get the active loop like those of a scan view."""
         cfg = self.config
         progress = progress or _RunProgress()
+        if not self.view_records:
+            return 0
         t0 = time.perf_counter()
         screws = self._fuse()
         positions = np.array([s.position_base_m for s in screws]).reshape(-1, 3)
@@ -532,11 +534,11 @@ class PackMapper:
         here = transform_points(self.T_ref_base, self.meter.camera_pose()[:3, 3])
         gaps.sort(key=lambda g: float(np.linalg.norm(g.position_m - here)))
         floor_z = self._floor_z()
-        intrinsics = self.view_records[0].intrinsics if self.view_records else None
+        intrinsics = self.view_records[0].intrinsics
         first_new = len(self.observations)
         self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
         for gap in gaps:
-            if progress.gap >= cfg.pattern.views or intrinsics is None:
+            if progress.gap >= cfg.pattern.views:
                 break
             t0 = time.perf_counter()
             if any(np.linalg.norm(o.position_base_m - gap.position_m) <= cfg.pattern.gap_radius_m
