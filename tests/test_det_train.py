@@ -128,6 +128,33 @@ def test_ema_ramps_in() -> None:
     assert ema.module.weight.item() == pytest.approx(1 - 0.9998 * (1 - math.exp(-1 / 2000)), rel=1e-6)
 
 
+
+def test_ema_follows_replaced_tensors() -> None:
+    """The EMA pairs its tensors with the model's once, and pairs them again when either side's tensors
+    are replaced (a new Parameter, a module moved or re-created) instead of averaging stale ones."""
+    model = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.BatchNorm1d(2))
+    ema = ModelEMA(model, 0.5, updates=10**6)  # decay ~ 0.5: each update moves the EMA halfway
+    start = ema.module[1].running_var.clone()
+    with torch.no_grad():
+        for t in model.state_dict().values():
+            if t.dtype.is_floating_point:
+                t.fill_(2.0)
+        model[1].num_batches_tracked.fill_(7)
+    ema.update(model)
+    assert torch.allclose(ema.module[1].running_var, (start + 2.0) / 2)  # buffers are averaged too
+    assert ema.module[1].num_batches_tracked.item() == 7  # integer buffers are copied
+    first = ema.module[0].weight.clone()
+    ema.update(model)
+    assert torch.allclose(ema.module[0].weight, (first + 2.0) / 2)
+    model[0].weight = torch.nn.Parameter(torch.full((2, 2), 10.0))  # a new tensor: the old pair is stale
+    before = ema.module[0].weight.clone()
+    ema.update(model)
+    assert torch.allclose(ema.module[0].weight, (before + 10.0) / 2)
+    ema.module[0].weight = torch.nn.Parameter(torch.zeros(2, 2), requires_grad=False)  # the EMA side too
+    ema.update(model)
+    assert torch.allclose(ema.module[0].weight, torch.full((2, 2), 5.0))
+
+
 TEST_DEVICE = os.environ.get("ACTIVESCREW_TEST_DEVICE", "cpu")
 
 

@@ -132,19 +132,43 @@ class ModelEMA:
             p.requires_grad_(False)
         self.decay = decay
         self.updates = updates
+        self._pairs: _EMAPairs | None = None
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         self.updates += 1
         d = self.decay * (1 - math.exp(-self.updates / 2000.0))
-        src = _unwrap(model).state_dict()
-        dst = self.module.state_dict()
-        floats = [k for k, v in dst.items() if v.dtype.is_floating_point]
+        pairs = self._pairs_for(_unwrap(model))
         # ema = d * ema + (1 - d) * model, in one fused pass over all float tensors
-        torch._foreach_lerp_([dst[k] for k in floats], [src[k].detach() for k in floats], 1.0 - d)
-        for k, v in dst.items():
-            if not v.dtype.is_floating_point:
-                v.copy_(src[k])
+        torch._foreach_lerp_(pairs.ema_floats, pairs.model_floats, 1.0 - d)
+        for ema_t, model_t in pairs.others:
+            ema_t.copy_(model_t)
+
+    def _pairs_for(self, model: nn.Module) -> _EMAPairs:
+        """The (EMA, model) tensor pairs by state-dict key, rebuilt only when either module's tensors were
+        replaced: two ``state_dict()`` calls per step cost about 2.5 % of a YOLOX-nano CPU step."""
+        key = _tensor_addresses(model) + _tensor_addresses(self.module)
+        if self._pairs is None or self._pairs.key != key:
+            src, dst = model.state_dict(), self.module.state_dict()
+            floats = [k for k, v in dst.items() if v.dtype.is_floating_point]
+            self._pairs = _EMAPairs(
+                key, [dst[k] for k in floats], [src[k].detach() for k in floats],
+                [(v, src[k]) for k, v in dst.items() if not v.dtype.is_floating_point],
+            )
+        return self._pairs
+
+
+@dataclass(frozen=True)
+class _EMAPairs:
+    key: tuple[int, ...]  # data addresses of both modules' parameters and buffers when paired
+    ema_floats: list[Tensor]
+    model_floats: list[Tensor]
+    others: list[tuple[Tensor, Tensor]]  # integer buffers (num_batches_tracked), copied
+
+
+def _tensor_addresses(module: nn.Module) -> tuple[int, ...]:
+    # The pairs hold references to the paired tensors, so a replaced tensor cannot reuse an address.
+    return tuple(t.data_ptr() for t in (*module.parameters(), *module.buffers()))
 
 
 def _unwrap(model: nn.Module) -> nn.Module:
