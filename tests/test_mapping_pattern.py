@@ -12,6 +12,7 @@ from activescrew.mapping.pattern import (
     gap_view,
     looks_hidden,
     one_surface,
+    open_share,
     pattern_gaps,
     supported,
 )
@@ -117,8 +118,65 @@ def test_the_gap_view_looks_past_the_bar_across_it_and_straight_down_when_nothin
     assert gap_view(GAP, wide, K, lambda T: True, CFG) is None
 
 
-def test_the_mapper_takes_one_view_at_a_hidden_gap_and_keeps_only_what_it_sees_there():
-    from activescrew.geometry.transforms import angle_between, look_along
+
+
+def test_a_taller_part_beside_the_gap_blocks_steep_views_far_along_the_ray():
+    from dataclasses import replace
+
+    from activescrew.mapping.pattern import _head_points
+
+    # a module 7 cm taller than the cover, from 10 cm beside the gap on: a 60 deg view over it meets its
+    # top about 14 cm along the ray
+    module_top = grid((0.1, 0.25), (-0.1, 0.1), 0.07, step=0.003)
+    cloud = np.vstack([COVER_SURFACE, module_top])
+    head = _head_points(GAP, CFG.disc_radius_m)
+    over = 0.38 * np.array([math.sin(math.radians(60)), 0.0, math.cos(math.radians(60))])
+    away = over * [-1.0, 1.0, 1.0]
+    assert open_share(head, over, cloud, CFG) < 0.1
+    assert open_share(head, away, cloud, CFG) == 1.0
+    assert open_share(head, over, cloud, replace(CFG, ray_span_m=(0.0015, 0.12))) == 1.0  # a span too short
+    # under a bar across x the gap shows only to views tilted along x: the one over the module is blocked
+    barred = np.vstack([COVER_SURFACE[np.abs(COVER_SURFACE[:, 0]) > BAR_HALF_X], BAR, module_top])
+    T, share = gap_view(GAP, barred, K, lambda T: True, CFG)
+    assert -T[2, 2] > 0.3 and T[0, 2] > 0.5 and share >= CFG.min_visible  # from -x, looking towards +x
+    T_short, _ = gap_view(GAP, barred, K, lambda T: True, replace(CFG, ray_span_m=(0.0015, 0.12)))
+    assert T_short[0, 2] < -0.5  # the short span chose the view over the module
+
+
+
+def test_the_ray_test_gives_what_every_ray_against_every_point_gives():
+    from activescrew.mapping.pattern import _head_points
+
+    def brute_force(head, camera, cloud):
+        u = camera - head
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        d = cloud[None] - head[:, None]
+        t = np.einsum("hmk,hk->hm", d, u)
+        off2 = np.einsum("hmk,hmk->hm", d, d) - t * t
+        blocked = (t > CFG.ray_span_m[0]) & (t < CFG.ray_span_m[1]) & (off2 < CFG.ray_radius_m**2)
+        return 1.0 - blocked.any(axis=1).mean()
+
+    rng = np.random.default_rng(3)
+    head = _head_points(GAP, CFG.disc_radius_m)
+    shares = []
+    for _ in range(40):
+        cloud = rng.uniform([-0.15, -0.15, -0.005], [0.15, 0.15, 0.15], size=(int(rng.integers(1, 20000)), 3))
+        direction = rng.normal(size=3)
+        direction[2] = abs(direction[2]) + 0.5
+        camera = 0.38 * direction / np.linalg.norm(direction)
+        shares.append(open_share(head, camera, cloud, CFG))
+        assert shares[-1] == brute_force(head, camera, cloud)
+    assert min(shares) < 0.5 < max(shares)  # blocked and open cases both occurred
+
+
+CORNERS = [np.array([0.2, -0.1, 0.1]), np.array([0.4, -0.1, 0.1]), np.array([0.2, 0.1, 0.1])]
+GAP_AT = np.array([0.4, 0.1, 0.1])
+
+
+def gap_mapper(bar_x_m: float, cfg=None):
+    """A mapper whose map holds three corners of a cover pattern (tops at z = 0.1 m) and one capture from
+    above: the cover 5 mm under the tops and a bar 16 mm wide along y, its top 3.5 mm over them, at x."""
+    from activescrew.geometry.transforms import look_along
     from activescrew.hardware.safety import SafetyLimits
     from activescrew.mapping.fusion import ViewRecord
     from activescrew.mapping.plan import ScanPlan
@@ -128,23 +186,30 @@ def test_the_mapper_takes_one_view_at_a_hidden_gap_and_keeps_only_what_it_sees_t
     from .test_mapping_confirm import _BlankCamera, _NoBoxes
     from .test_mapping_fusion import obs
 
-    corners = [np.array([0.2, -0.1, 0.1]), np.array([0.4, -0.1, 0.1]), np.array([0.2, 0.1, 0.1])]
-    gap = np.array([0.4, 0.1, 0.1])
     T_top = look_along(UP, np.array([0.3, 0.0, 0.1]), 0.4, np.array([1.0, 0.0, 0.0]))
-    # depth from above: the cover 5 mm under the heads' tops, and a bar 16 mm wide along y resting on the gap
     v, u = np.mgrid[0 : K.height : 4, 0 : K.width : 4]
     rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones(u.shape)], axis=-1) @ T_top[:3, :3].T
     o = T_top[:3, 3]
     t_bar = (0.1035 - o[2]) / rays[..., 2]
-    on_bar = (np.abs(o[0] + t_bar * rays[..., 0] - gap[0]) < 0.008) & (np.abs(o[1] + t_bar * rays[..., 1]) < 0.2)
+    on_bar = (np.abs(o[0] + t_bar * rays[..., 0] - bar_x_m) < 0.008) & (np.abs(o[1] + t_bar * rays[..., 1]) < 0.2)
     depth = np.where(on_bar, t_bar, (0.095 - o[2]) / rays[..., 2])  # camera z: the rays have z = 1
     arm = FakeArm(T_top, SafetyLimits())
     plan = ScanPlan(viewpoints=[], base_positions=[np.eye(4)], tiles=[])
-    mapper = PackMapper(_NoBoxes(), _BlankCamera(), arm, plan, MapConfig(), reachable=lambda T: True)  # type: ignore[arg-type]
+    mapper = PackMapper(_NoBoxes(), _BlankCamera(), arm, plan, cfg or MapConfig(), reachable=lambda T: True)  # type: ignore[arg-type]
     mapper.view_records.append(ViewRecord(0, T_top, K, depth.astype(np.float32), 4))
-    for i, c in enumerate(corners):
+    for i, c in enumerate(CORNERS):
         mapper.observations += [obs(c, 10 + i, tilt=0.0, score=0.95), obs(c, 20 + i, tilt=10.0, score=0.95)]
     assert len(mapper._fuse()) == 3
+    return mapper, arm
+
+
+def test_the_mapper_takes_one_view_at_a_hidden_gap_and_keeps_only_what_it_sees_there():
+    from activescrew.geometry.transforms import angle_between
+
+    from .test_mapping_fusion import obs
+
+    corners, gap = CORNERS, GAP_AT
+    mapper, arm = gap_mapper(gap[0])  # the bar rests on the gap
     assert mapper._pattern_gaps() == 1
     assert [row["phase"] for row in mapper.views] == ["gap"] and mapper.meter.motion_s["gap"] > 0
     T = arm.camera_pose()
@@ -159,3 +224,5 @@ def test_the_mapper_takes_one_view_at_a_hidden_gap_and_keeps_only_what_it_sees_t
     kept = [o for o in mapper.observations if o.view_id == view_id]
     assert len(kept) == 1 and kept[0] is near
     assert len(mapper.set_aside) == 1 and np.allclose(mapper.set_aside[0][1], far.position_base_m)
+
+

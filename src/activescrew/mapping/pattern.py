@@ -64,9 +64,9 @@ class PatternConfig:
     # holds every 4th depth pixel in 4 mm voxels: about 3 mm apart at 0.4 m), m
     ray_radius_m: float = 0.0025
     # ...between this far from the point (the surface at the head's foot is not in the way; a bar resting
-    # on the head is: its top stands 3 mm over the head's) and this far (bars and cables over a head lie
-    # within centimetres of it), m
-    ray_span_m: tuple[float, float] = (0.0015, 0.12)
+    # on the head is: its top stands 3 mm over the head's) and this far (nearly to the camera: a module
+    # 7 cm taller than a cover 11 cm beside it blocks a 60 deg view 13 cm along the ray), m
+    ray_span_m: tuple[float, float] = (0.0015, 0.35)
 
     def __post_init__(self) -> None:
         if self.views < 0 or self.azimuths < 1:
@@ -222,6 +222,7 @@ def open_share(head_m: FloatArray, camera_m: FloatArray, cloud_m: FloatArray, cf
     along the ray."""
     if not len(cloud_m):
         return 1.0
+    cloud_m = _near_rays(head_m, camera_m, cloud_m, cfg)
     u = camera_m - head_m
     u /= np.linalg.norm(u, axis=1, keepdims=True)  # [H, 3] towards the camera
     d = cloud_m[None, :, :] - head_m[:, None, :]  # [H, M, 3]
@@ -229,6 +230,21 @@ def open_share(head_m: FloatArray, camera_m: FloatArray, cloud_m: FloatArray, cf
     off2 = np.einsum("hmk,hmk->hm", d, d) - t * t  # squared distance off the ray
     blocked = (t > cfg.ray_span_m[0]) & (t < cfg.ray_span_m[1]) & (off2 < cfg.ray_radius_m**2)
     return float(1.0 - blocked.any(axis=1).mean())
+
+
+def _near_rays(head_m: FloatArray, camera_m: FloatArray, cloud_m: FloatArray, cfg: PatternConfig) -> FloatArray:
+    """The cloud points (m) that can block a ray from a head point to the camera: those within the head's
+    radius plus ``ray_radius_m`` of the segment from the head's centre to the camera (every ray lies
+    inside that cylinder), so that ``open_share`` compares each ray with these alone."""
+    centre = head_m.mean(axis=0)
+    axis = camera_m - centre
+    length = float(np.linalg.norm(axis))
+    axis = axis / length
+    radius = float(np.max(np.linalg.norm(head_m - centre, axis=1))) + cfg.ray_radius_m
+    d = np.asarray(cloud_m, dtype=float) - centre  # [M, 3]
+    t = d @ axis
+    off2 = np.einsum("mk,mk->m", d, d) - t * t
+    return cloud_m[(t > -radius) & (t < length + radius) & (off2 < radius * radius)]
 
 
 def gap_view(
