@@ -128,7 +128,6 @@ def test_ema_ramps_in() -> None:
     assert ema.module.weight.item() == pytest.approx(1 - 0.9998 * (1 - math.exp(-1 / 2000)), rel=1e-6)
 
 
-
 def test_ema_follows_replaced_tensors() -> None:
     """The EMA pairs its tensors with the model's once, and pairs them again when either side's tensors
     are replaced (a new Parameter, a module moved or re-created) instead of averaging stale ones."""

@@ -118,8 +118,6 @@ def test_the_gap_view_looks_past_the_bar_across_it_and_straight_down_when_nothin
     assert gap_view(GAP, wide, K, lambda T: True, CFG) is None
 
 
-
-
 def test_a_taller_part_beside_the_gap_blocks_steep_views_far_along_the_ray():
     from dataclasses import replace
 
@@ -141,7 +139,6 @@ def test_a_taller_part_beside_the_gap_blocks_steep_views_far_along_the_ray():
     assert -T[2, 2] > 0.3 and T[0, 2] > 0.5 and share >= CFG.min_visible  # from -x, looking towards +x
     T_short, _ = gap_view(GAP, barred, K, lambda T: True, replace(CFG, ray_span_m=(0.0015, 0.12)))
     assert T_short[0, 2] < -0.5  # the short span chose the view over the module
-
 
 
 def test_the_ray_test_gives_what_every_ray_against_every_point_gives():
@@ -169,14 +166,8 @@ def test_the_ray_test_gives_what_every_ray_against_every_point_gives():
     assert min(shares) < 0.5 < max(shares)  # blocked and open cases both occurred
 
 
-CORNERS = [np.array([0.2, -0.1, 0.1]), np.array([0.4, -0.1, 0.1]), np.array([0.2, 0.1, 0.1])]
-GAP_AT = np.array([0.4, 0.1, 0.1])
-
-
-def gap_mapper(bar_x_m: float, cfg=None):
-    """A mapper whose map holds three corners of a cover pattern (tops at z = 0.1 m) and one capture from
-    above: the cover 5 mm under the tops and a bar 16 mm wide along y, its top 3.5 mm over them, at x."""
-    from activescrew.geometry.transforms import look_along
+def test_the_mapper_takes_one_view_at_a_hidden_gap_and_keeps_only_what_it_sees_there():
+    from activescrew.geometry.transforms import angle_between, look_along
     from activescrew.hardware.safety import SafetyLimits
     from activescrew.mapping.fusion import ViewRecord
     from activescrew.mapping.plan import ScanPlan
@@ -186,30 +177,23 @@ def gap_mapper(bar_x_m: float, cfg=None):
     from .test_mapping_confirm import _BlankCamera, _NoBoxes
     from .test_mapping_fusion import obs
 
+    corners = [np.array([0.2, -0.1, 0.1]), np.array([0.4, -0.1, 0.1]), np.array([0.2, 0.1, 0.1])]
+    gap = np.array([0.4, 0.1, 0.1])
     T_top = look_along(UP, np.array([0.3, 0.0, 0.1]), 0.4, np.array([1.0, 0.0, 0.0]))
+    # depth from above: the cover 5 mm under the heads' tops, and a bar 16 mm wide along y resting on the gap
     v, u = np.mgrid[0 : K.height : 4, 0 : K.width : 4]
     rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones(u.shape)], axis=-1) @ T_top[:3, :3].T
     o = T_top[:3, 3]
     t_bar = (0.1035 - o[2]) / rays[..., 2]
-    on_bar = (np.abs(o[0] + t_bar * rays[..., 0] - bar_x_m) < 0.008) & (np.abs(o[1] + t_bar * rays[..., 1]) < 0.2)
+    on_bar = (np.abs(o[0] + t_bar * rays[..., 0] - gap[0]) < 0.008) & (np.abs(o[1] + t_bar * rays[..., 1]) < 0.2)
     depth = np.where(on_bar, t_bar, (0.095 - o[2]) / rays[..., 2])  # camera z: the rays have z = 1
     arm = FakeArm(T_top, SafetyLimits())
     plan = ScanPlan(viewpoints=[], base_positions=[np.eye(4)], tiles=[])
-    mapper = PackMapper(_NoBoxes(), _BlankCamera(), arm, plan, cfg or MapConfig(), reachable=lambda T: True)  # type: ignore[arg-type]
+    mapper = PackMapper(_NoBoxes(), _BlankCamera(), arm, plan, MapConfig(), reachable=lambda T: True)  # type: ignore[arg-type]
     mapper.view_records.append(ViewRecord(0, T_top, K, depth.astype(np.float32), 4))
-    for i, c in enumerate(CORNERS):
+    for i, c in enumerate(corners):
         mapper.observations += [obs(c, 10 + i, tilt=0.0, score=0.95), obs(c, 20 + i, tilt=10.0, score=0.95)]
     assert len(mapper._fuse()) == 3
-    return mapper, arm
-
-
-def test_the_mapper_takes_one_view_at_a_hidden_gap_and_keeps_only_what_it_sees_there():
-    from activescrew.geometry.transforms import angle_between
-
-    from .test_mapping_fusion import obs
-
-    corners, gap = CORNERS, GAP_AT
-    mapper, arm = gap_mapper(gap[0])  # the bar rests on the gap
     assert mapper._pattern_gaps() == 1
     assert [row["phase"] for row in mapper.views] == ["gap"] and mapper.meter.motion_s["gap"] > 0
     T = arm.camera_pose()
@@ -224,5 +208,3 @@ def test_the_mapper_takes_one_view_at_a_hidden_gap_and_keeps_only_what_it_sees_t
     kept = [o for o in mapper.observations if o.view_id == view_id]
     assert len(kept) == 1 and kept[0] is near
     assert len(mapper.set_aside) == 1 and np.allclose(mapper.set_aside[0][1], far.position_base_m)
-
-
