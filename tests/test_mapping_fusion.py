@@ -231,6 +231,32 @@ def test_the_occlusion_tolerance_shrinks_with_an_uncertain_position():
         FusionConfig(miss_occlusion_sigma_gain=-1.0)
 
 
+def test_a_head_placed_on_the_bar_over_it_moves_to_where_a_steep_view_saw_it():
+    """From above, the box of a head under a busbar reads the bar's depth and places the head on the bar,
+    7 mm up, where five other views see the bar and no head: dropped for its misses (scoring 0.8, too low
+    to exempt it from them). A view from the side that looked under the bar placed it right; the map takes
+    that position."""
+    p = np.array([0.5, 0.0, 0.1])
+    on_bar = obs(p, 0, tilt=2, score=0.8, offset=(0.0, 0.0, 0.007))
+    bar = views_measuring(p, 0.007)  # the bar's top is 7 mm above the head, where on_bar lies
+    assert fuse([on_bar], views=bar) == []
+    for side in (obs(p, 9, tilt=60, offset=(0.001, 0.0, 0.0)), obs(p, 9, tilt=40, offset=(0.001, 0.0, 0.0))):
+        screws = fuse([on_bar, side], views=bar)
+        assert len(screws) == 1 and screws[0].views == 2 and screws[0].misses == 0
+        assert np.linalg.norm(screws[0].position_base_m - p) < 0.0015
+        assert screws[0].confidence >= FusionConfig().min_confidence
+        # placed by the side view, so it counts as seen from there: not aligned, to be revisited
+        assert screws[0].best_view_angle_deg == pytest.approx(side.view_angle_deg) and screws[0].needs_revisit
+        assert fuse([on_bar, side], FusionConfig(relocate_missed=False), views=bar) == []
+    # a side view of something 12 mm away is another matter, and so is one of the other class
+    assert fuse([on_bar, obs(p, 9, tilt=60, offset=(0.0, 0.012, 0.007))], views=bar) == []
+    assert fuse([on_bar, obs(p, 9, cls="hex_nut", tilt=60, offset=(0.001, 0.0, 0.0))], views=bar) == []
+    # where the other views see the surface at the side view's position too, nothing is rescued
+    surface = views_measuring(p, 0.0) + views_measuring(p + [0.0, 0.0, 0.007], 0.0)
+    surface = [replace(v, view_id=v.view_id + 10 * (i // 5)) for i, v in enumerate(surface)]
+    assert fuse([on_bar, obs(p, 9, tilt=60, offset=(0.001, 0.0, 0.0))], views=surface) == []
+
+
 def test_misses_do_not_remove_a_screw_seen_twice_and_once_clearly_near_its_axis():
     """A network misses well-visible heads in some top views; two views, one near the axis with a sure
     whole box, outweigh that."""

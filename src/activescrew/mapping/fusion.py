@@ -100,6 +100,12 @@ class FusionConfig:
     # that show those screws best)
     use_verifier: bool = True
     verified_min_score: float = 0.5  # ...(chosen on recorded development maps 11000-11019), -
+    # A screw that the final map would drop only for its misses is placed again on the other observations
+    # within associate_radius_m of it (steep ones up to steep_only_max_view_angle_deg included) when
+    # that position leaves enough misses out to keep it: a box from above whose depth lies on the part
+    # over a hidden head places the head on that part, where every other view sees nothing, while the
+    # steep view that looked under the part placed it right (False = off)
+    relocate_missed: bool = True
 
     def __post_init__(self) -> None:
         if self.associate_radius_m <= 0 or self.associate_radius_other_class_m <= 0:
@@ -562,6 +568,9 @@ def _fuse_up_to(
     excused: Sequence[tuple[int, FloatArray]] = (),
 ) -> list[FusedScrew]:
     """``fuse`` over the observations seen within ``cfg.max_view_angle_deg``."""
+    steeper = [
+        o for o in observations if cfg.max_view_angle_deg < o.view_angle_deg <= cfg.steep_only_max_view_angle_deg
+    ]
     observations = [o for o in observations if o.view_angle_deg <= cfg.max_view_angle_deg]
     out: list[FusedScrew] = []
     per_view: dict[int, list[FloatArray]] = {}
@@ -596,6 +605,13 @@ def _fuse_up_to(
         counted = 0 if misses and _seen_clearly(support, len(seen), cfg) else misses
         # one pseudo-hit: a single miss (hidden behind a thin part) does not halve the confidence
         confidence = share * noisy_or * (len(seen) + 1) / (len(seen) + 1 + counted)
+        if confidence < cfg.min_confidence <= share * noisy_or and cfg.relocate_missed and views:
+            moved = _relocated(position, axis, cls, share, obs, support, steeper, geometry, cfg, detected_near)
+            if moved is not None:  # the observations that now place it give its view angles
+                position, sigma_m, support, misses, confidence, placing = moved
+                seen = {o.view_id for o in support}
+                angles = [o.view_angle_deg for o in placing]
+                full_angles = [a for a, o in zip(angles, placing, strict=True) if not o.truncated] or [90.0]
         if confidence < cfg.min_confidence:
             continue
         if len(seen) < cfg.min_views_all_unreliable and all(o.truncated for o in support):
@@ -617,6 +633,50 @@ def _fuse_up_to(
             )
         )
     return drop_close_duplicates(out, cfg.final_duplicate_radius_m)
+
+
+def _relocated(
+    position: FloatArray,
+    axis: FloatArray,
+    cls: str,
+    share: float,
+    core: list[Observation],
+    support: list[Observation],
+    steeper: list[Observation],
+    geometry: _ViewGeometry,
+    cfg: FusionConfig,
+    detected_near: dict[int, FloatArray],
+) -> tuple[FloatArray, float, list[Observation], int, float, list[Observation]] | None:
+    """``position`` (base frame, m) moved onto the heaviest consistent group of the other observations of
+    class ``cls`` within the association radius (the group's ``support`` outside its ``core``, and
+    ``steeper`` ones) whose position keeps the confidence at ``cfg.min_confidence``: (position, sigma m,
+    support, misses, confidence, that group), or None. The class ``share`` of the vote and the ``axis`` (base frame)
+    stay the core's: its plane fits are the best-aligned."""
+    in_core = {id(o) for o in core}
+    others = [o for o in support if id(o) not in in_core and o.class_name == cls] + [
+        o
+        for o in steeper
+        if o.class_name == cls and float(np.linalg.norm(o.position_base_m - position)) < cfg.associate_radius_m
+    ]
+    while others:
+        alternative = _consistent(others, cfg)
+        w = _weights(alternative, cfg)
+        moved = (w[:, None] * np.array([o.position_base_m for o in alternative])).sum(0) / w.sum()
+        if float(np.linalg.norm(moved - position)) >= cfg.associate_radius_m / 2:
+            with_it = support + [o for o in alternative if all(o is not s for s in support)]
+            seen = {o.view_id for o in with_it}
+            noisy_or = 1.0 - float(
+                np.prod([1.0 - min(max(o.score, 0.0), 1.0) for o in with_it if o.class_name == cls])
+            )
+            sigma_m = float(1.0 / math.sqrt(w.sum()))
+            misses = _misses(moved, axis, seen, geometry, cfg, detected_near, sigma_m)
+            counted = 0 if misses and _seen_clearly(with_it, len(seen), cfg) else misses
+            confidence = share * noisy_or * (len(seen) + 1) / (len(seen) + 1 + counted)
+            if confidence >= cfg.min_confidence:
+                return moved, sigma_m, with_it, misses, confidence, alternative
+        taken = {id(o) for o in alternative}
+        others = [o for o in others if id(o) not in taken]
+    return None
 
 
 def _seen_clearly(support: list[Observation], views: int, cfg: FusionConfig) -> bool:
