@@ -398,6 +398,9 @@ def test_a_screw_seen_only_steeply_is_mapped_from_those_views_alone():
     # turned off, or steeper than the limit: only the other screw
     assert len(fuse([steep, obs(q, 1)], FusionConfig(steep_only_max_view_angle_deg=cfg.max_view_angle_deg))) == 1
     assert len(fuse([obs(p, 0, tilt=75), obs(q, 1)])) == 1
+    # 68 deg: within the default 70 deg (a busbar nut seen whole only from there), past the earlier 66
+    assert len(fuse([obs(p, 0, tilt=68), obs(q, 1)])) == 2
+    assert len(fuse([obs(p, 0, tilt=68), obs(q, 1)], FusionConfig(steep_only_max_view_angle_deg=66.0))) == 1
 
 
 def test_a_head_cut_off_from_above_and_whole_from_the_side_is_mapped_from_the_side():

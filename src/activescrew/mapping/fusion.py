@@ -54,8 +54,9 @@ class FusionConfig:
     max_view_angle_deg: float = 52.0  # detections seen more obliquely are not fused (box centre off), deg
     # ...except that a screw detected well only from views up to this angle (beside or under a busbar's
     # edge: the other views see nothing, or only part of the head) is mapped with them, when no mapped
-    # screw lies within associate_radius_m; max_view_angle_deg turns it off (chosen on packs 11000-11039), deg
-    steep_only_max_view_angle_deg: float = 66.0
+    # screw lies within associate_radius_m; max_view_angle_deg turns it off (66 chosen on packs 11000-11039,
+    # 70 on the development maps 11000-11019: a busbar nut seen whole only from 68 deg), deg
+    steep_only_max_view_angle_deg: float = 70.0
     aligned_angle_deg: float = 3.0  # a view this close to the screw's axis counts as aligned, deg
     min_confidence: float = 0.5  # final-map screws below this confidence are dropped (chosen on packs 11000-11007)
     scan_min_confidence: float = 0.35  # ...and while scanning, so that alignments and revisits can still confirm them
