@@ -339,6 +339,21 @@ def test_screws_seen_only_through_unreliable_boxes_need_enough_views():
         FusionConfig(min_views_all_unreliable=0)
 
 
+def test_screws_seen_only_through_unreliable_boxes_go_when_views_missed_them():
+    """Three cut boxes and two views that show the surface where the head would be: confident enough
+    (0.67), but on the development maps every such screw with two or more misses was a wrong entry."""
+    p = np.array([0.5, 0.0, 0.1])
+    three = [unreliable(p, 0, 0.0), unreliable(p, 6, 5.0), unreliable(p, 7, 10.0)]
+    surface = views_measuring(p, 0.0)
+    assert fuse(three, views=surface[:2]) == []
+    kept = fuse(three, FusionConfig(all_unreliable_max_misses=2), views=surface[:2])
+    assert len(kept) == 1 and kept[0].misses == 2 and kept[0].confidence > FusionConfig().min_confidence
+    assert len(fuse(three, views=surface[:1])) == 1  # one miss is allowed
+    assert len(fuse([*three[:2], obs(p, 7, tilt=10.0)], views=surface[:2])) == 1  # one whole box: the rule is off
+    with pytest.raises(ValueError, match="all_unreliable_max_misses"):
+        FusionConfig(all_unreliable_max_misses=-1)
+
+
 def test_oblique_box_centre_is_taken_at_mid_height_of_the_head():
     from types import SimpleNamespace
 

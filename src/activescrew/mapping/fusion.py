@@ -65,6 +65,10 @@ class FusionConfig:
     # seen side-on above a flange's front face came back in 2 views (chosen on packs 11000-11019: 5 of
     # the truth double's 9 wrong entries and 2 of the network's 7 went, no matched screw), -
     min_views_all_unreliable: int = 3
+    # ...and are dropped when more than this many views should have seen them and did not: on the recorded
+    # development maps 11000-11019 such screws with 2-5 misses were all wrong entries (5 of them, both
+    # detectors), the one correct one had none, -
+    all_unreliable_max_misses: int = 1
     # final-map screws whose detections score below this on average... (0 = off; chosen on packs 11000-11019)
     weak_mean_score: float = 0.5
     # ...and whose fused position is less certain than this are dropped: many weak detections make a
@@ -122,6 +126,10 @@ class FusionConfig:
             )
         if self.min_views_all_unreliable < 1:
             raise ValueError(f"FusionConfig.min_views_all_unreliable must be >= 1, got {self.min_views_all_unreliable}")
+        if self.all_unreliable_max_misses < 0:
+            raise ValueError(
+                f"FusionConfig.all_unreliable_max_misses must be >= 0, got {self.all_unreliable_max_misses}"
+            )
         if self.tall_head_excess_m <= 0 or not 0.0 <= self.tall_head_factor <= 1.0:
             raise ValueError(
                 "FusionConfig: tall_head_excess_m must be positive (m) and tall_head_factor in [0, 1], got "
@@ -615,7 +623,9 @@ def _fuse_up_to(
                 full_angles = [a for a, o in zip(angles, placing, strict=True) if not o.truncated] or [90.0]
         if confidence < cfg.min_confidence:
             continue
-        if len(seen) < cfg.min_views_all_unreliable and all(o.truncated for o in support):
+        if all(o.truncated for o in support) and (
+            len(seen) < cfg.min_views_all_unreliable or misses > cfg.all_unreliable_max_misses
+        ):
             continue
         if _weak(support, sigma_m, cfg):
             continue
