@@ -605,16 +605,12 @@ def _fuse_up_to(
         )
         axis = np.asarray(obs[best].axis_base, dtype=float)
         axis = axis / np.linalg.norm(axis)
-        noisy_or = 1.0 - float(
-            np.prod([1.0 - min(max(o.score, 0.0), 1.0) for o in support if o.class_name == cls])
-        )
         seen = {o.view_id for o in support}
         sigma_m = float(1.0 / math.sqrt(w.sum()))
         misses = _misses(position, axis, seen, geometry, cfg, detected_near, sigma_m) if views else 0
-        counted = 0 if misses and _seen_clearly(support, len(seen), cfg) else misses
-        # one pseudo-hit: a single miss (hidden behind a thin part) does not halve the confidence
-        confidence = share * noisy_or * (len(seen) + 1) / (len(seen) + 1 + counted)
-        if confidence < cfg.min_confidence <= share * noisy_or and cfg.relocate_missed and views:
+        confidence = _confidence(share, support, cls, misses, cfg)
+        dropped_for_misses = confidence < cfg.min_confidence <= _confidence(share, support, cls, 0, cfg)
+        if dropped_for_misses and cfg.relocate_missed and views:
             moved = _relocated(position, axis, cls, share, obs, support, steeper, geometry, cfg, detected_near)
             if moved is not None:  # the observations that now place it give its view angles
                 position, sigma_m, support, misses, confidence, placing = moved
@@ -646,6 +642,15 @@ def _fuse_up_to(
     return drop_close_duplicates(out, cfg.final_duplicate_radius_m)
 
 
+def _confidence(share: float, support: list[Observation], cls: str, misses: int, cfg: FusionConfig) -> float:
+    """Vote ``share`` x noisy-OR of the ``cls`` scores x (views + 1) / (views + 1 + counted misses)."""
+    views = len({o.view_id for o in support})
+    counted = 0 if misses and _seen_clearly(support, views, cfg) else misses
+    noisy_or = 1.0 - float(np.prod([1.0 - min(max(o.score, 0.0), 1.0) for o in support if o.class_name == cls]))
+    # one pseudo-hit: a single miss (hidden behind a thin part) does not halve the confidence
+    return share * noisy_or * (views + 1) / (views + 1 + counted)
+
+
 def _relocated(
     position: FloatArray,
     axis: FloatArray,
@@ -675,14 +680,9 @@ def _relocated(
         moved = (w[:, None] * np.array([o.position_base_m for o in alternative])).sum(0) / w.sum()
         if float(np.linalg.norm(moved - position)) >= cfg.associate_radius_m / 2:
             with_it = support + [o for o in alternative if all(o is not s for s in support)]
-            seen = {o.view_id for o in with_it}
-            noisy_or = 1.0 - float(
-                np.prod([1.0 - min(max(o.score, 0.0), 1.0) for o in with_it if o.class_name == cls])
-            )
             sigma_m = float(1.0 / math.sqrt(w.sum()))
-            misses = _misses(moved, axis, seen, geometry, cfg, detected_near, sigma_m)
-            counted = 0 if misses and _seen_clearly(with_it, len(seen), cfg) else misses
-            confidence = share * noisy_or * (len(seen) + 1) / (len(seen) + 1 + counted)
+            misses = _misses(moved, axis, {o.view_id for o in with_it}, geometry, cfg, detected_near, sigma_m)
+            confidence = _confidence(share, with_it, cls, misses, cfg)
             if confidence >= cfg.min_confidence:
                 return moved, sigma_m, with_it, misses, confidence, alternative
         taken = {id(o) for o in alternative}
