@@ -13,6 +13,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -379,7 +380,7 @@ def _merge_oblique(
 
     def centre(group: list[int]) -> FloatArray:
         w = np.array([1.0 / observation_sigma_m(observations[i], cfg) ** 2 for i in group])
-        return (w[:, None] * np.array([observations[i].position_base_m for i in group])).sum(0) / w.sum()
+        return _weighted_position([observations[i] for i in group], w)
 
     groups = [list(g) for g in members]
     alive = [True] * len(groups)
@@ -593,7 +594,7 @@ def _fuse_up_to(
         support = [observations[i] for i in group]
         obs = _consistent(support, cfg)  # position, class and axis from the consistent core
         w = _weights(obs, cfg)
-        position = (w[:, None] * np.array([o.position_base_m for o in obs])).sum(0) / w.sum()
+        position = _weighted_position(obs, w)
         votes = _class_tally(obs, w.tolist(), [class_vote(o, cfg) for o in obs])
         cls = max(votes, key=lambda k: votes[k])
         share = votes[cls] / sum(votes.values())
@@ -642,6 +643,20 @@ def _fuse_up_to(
     return drop_close_duplicates(out, cfg.final_duplicate_radius_m)
 
 
+class _Relocation(NamedTuple):
+    position: FloatArray  # [3] the new position, base frame, m
+    sigma_m: float  # its 1-sigma, m
+    support: list[Observation]  # the screw's observations with the group that places it
+    misses: int  # at the new position
+    confidence: float
+    placing: list[Observation]  # the group that places it
+
+
+def _weighted_position(obs: Sequence[Observation], weights: FloatArray) -> FloatArray:
+    """The ``weights``-weighted mean of the observations' positions, base frame, m."""
+    return (weights[:, None] * np.array([o.position_base_m for o in obs])).sum(0) / weights.sum()
+
+
 def _confidence(share: float, support: list[Observation], cls: str, misses: int, cfg: FusionConfig) -> float:
     """Vote ``share`` x noisy-OR of the ``cls`` scores x (views + 1) / (views + 1 + counted misses)."""
     views = len({o.view_id for o in support})
@@ -662,13 +677,12 @@ def _relocated(
     geometry: _ViewGeometry,
     cfg: FusionConfig,
     detected_near: dict[int, FloatArray],
-) -> tuple[FloatArray, float, list[Observation], int, float, list[Observation]] | None:
+) -> _Relocation | None:
     """``position`` (base frame, m) moved onto the heaviest consistent group of the other observations of
     class ``cls`` within the association radius (the group's ``support`` outside its ``core``, and
-    ``steeper`` ones) whose position keeps the confidence at ``cfg.min_confidence``: (position, sigma m,
-    support, misses, confidence, that group), or None. The class ``share`` of the vote and the ``axis`` (base frame)
-    stay the core's: its plane fits are the best-aligned."""
-    in_core = {id(o) for o in core}
+    ``steeper`` ones) whose position keeps the confidence at ``cfg.min_confidence``, or None. The class
+    ``share`` of the vote and the ``axis`` (base frame) stay the core's: its plane fits are the best-aligned."""
+    in_core, in_support = {id(o) for o in core}, {id(o) for o in support}
     others = [o for o in support if id(o) not in in_core and o.class_name == cls] + [
         o
         for o in steeper
@@ -677,14 +691,14 @@ def _relocated(
     while others:
         alternative = _consistent(others, cfg)
         w = _weights(alternative, cfg)
-        moved = (w[:, None] * np.array([o.position_base_m for o in alternative])).sum(0) / w.sum()
+        moved = _weighted_position(alternative, w)
         if float(np.linalg.norm(moved - position)) >= cfg.associate_radius_m / 2:
-            with_it = support + [o for o in alternative if all(o is not s for s in support)]
+            with_it = support + [o for o in alternative if id(o) not in in_support]
             sigma_m = float(1.0 / math.sqrt(w.sum()))
             misses = _misses(moved, axis, {o.view_id for o in with_it}, geometry, cfg, detected_near, sigma_m)
             confidence = _confidence(share, with_it, cls, misses, cfg)
             if confidence >= cfg.min_confidence:
-                return moved, sigma_m, with_it, misses, confidence, alternative
+                return _Relocation(moved, sigma_m, with_it, misses, confidence, alternative)
         taken = {id(o) for o in alternative}
         others = [o for o in others if id(o) not in taken]
     return None
