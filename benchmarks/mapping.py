@@ -31,6 +31,7 @@ def run_pack(
     seed: int, weights: str | None, conf: float, look_past_views: int, refiner: Any, flip_tta: bool = False,
     box_from_view: bool = False, occluded_box_fit: bool = True, plane_behind: bool = True,
     confirm_views: int | None = None, verifier: Any = None, gap_views: int | None = None,
+    tiled_phases: tuple[str, ...] | None = None,
 ) -> dict[str, Any]:
     from activescrew.mapping.confirm import ConfirmConfig
     from activescrew.mapping.scan import MapConfig
@@ -65,7 +66,8 @@ def run_pack(
         result, truth = map_simulated_pack(
             cell, detector, MapConfig(look_past_views=look_past_views, occluded_box_fit=occluded_box_fit,
                                      plane_behind=plane_behind,
-                                     confirm=confirm, pattern=pattern),
+                                     confirm=confirm, pattern=pattern,
+                                     tiled_phases=MapConfig().tiled_phases if tiled_phases is None else tiled_phases),
             box_refiner=refiner, patches=patches,
         )
         wall_s = time.perf_counter() - t0
@@ -148,6 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--confirm-views", type=int, default=confirm_default, metavar="N",
                         help=f"at most N closer views of sightings too weak for the map ({confirm_default}, the "
                              "map default; 0 = off)")
+    tiled_default = ",".join(MapConfig().tiled_phases) or "none"
+    parser.add_argument("--tiled-phases", default=tiled_default, metavar="PHASES",
+                        help=f"views detected on zoomed tiles as well ({tiled_default}, the map default; 'none' "
+                             "= off; the network only)")
     verifier_group = parser.add_mutually_exclusive_group()
     verifier_group.add_argument("--verifier", help="detection-verifier checkpoint for the network's boxes (default: "
                                                    "the shipped one; the truth double's boxes are not checked)")
@@ -167,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--gap-views must be >= 0, got {args.gap_views}")
     if args.threads is not None and args.threads < 1:
         parser.error(f"--threads must be at least 1, got {args.threads}")
+    from activescrew.mapping.commands import parse_tiled_phases
+
+    tiled_phases = parse_tiled_phases(args.tiled_phases)
     import torch
 
     if args.threads:
@@ -192,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         row = run_pack(
             args.first_seed + i, args.weights, args.conf, args.look_past_views, refiner, args.flip_tta,
             args.pack_box_from_view, not args.no_occluded_box_fit, not args.no_plane_behind, args.confirm_views,
-            verifier, args.gap_views,
+            verifier, args.gap_views, tiled_phases,
         )
         rows.append(row)
         print(
@@ -208,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
         f"cut boxes placed {'by their centre' if args.no_occluded_box_fit else 'by their uncut edges'}, "
         f"heads under their first plane {'left there' if args.no_plane_behind else 'placed on the plane behind'}, "
         f"confirmation views <= {args.confirm_views}, detection verifier: {verifier_label}, "
+        f"zoomed tiles in {', '.join(tiled_phases) if tiled_phases and args.weights else 'no'} views, "
         f"{torch.get_num_threads()} torch threads; "
         + ", ".join(f"{k} {v}" for k, v in packages.items()) + "\n"
     )
@@ -280,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
                         "packages": packages,
                         "occluded_box_fit": not args.no_occluded_box_fit,
                         "plane_behind": not args.no_plane_behind, "confirm_views": args.confirm_views,
-                        "gap_views": args.gap_views,
+                        "gap_views": args.gap_views, "tiled_phases": list(tiled_phases),
                         "verifier": verifier_label,
                         "rows": rows, "summary": summary}, indent=1)
         )

@@ -121,6 +121,15 @@ def test_negative_gap_views_is_refused():
         main(["map", "--sim", "--truth-detector", "--gap-views", "-1"])
 
 
+def test_unknown_tiled_phases_are_refused_by_name():
+    from activescrew.mapping.commands import parse_tiled_phases
+
+    with pytest.raises(SystemExit, match=r"--tiled-phases 'scan,aligned': aligned is not a phase"):
+        main(["map", "--sim", "--truth-detector", "--tiled-phases", "scan,aligned"])
+    assert parse_tiled_phases("none") == ()
+    assert parse_tiled_phases(" gap, scan ") == ("gap", "scan")
+
+
 def test_screws_under_a_busbar_are_out_of_sight_and_scored_apart():
     from activescrew.mapping.simulation import score_map, screws_in_sight
     from activescrew.sim import SimCell
@@ -440,3 +449,47 @@ def test_a_fault_midway_stops_the_map_and_keeps_what_was_seen(tmp_path, monkeypa
     stopped_after = calls["move"] if fault == "protective stop" else calls["read"]
     assert stopped_after == (61 if fault == "protective stop" else 7)  # nothing was tried after the fault
     assert stops  # and the arm was told to stop
+
+
+class _TileAwareTruth:
+    """The truth double with a ``tiled`` version (as a network ``Detector`` has) that adds a box on a flat
+    spot, so that the views detected through the tiles can be told apart."""
+
+    def __init__(self, cell):
+        self.plain, self.tiled_calls = _PrintedHexDetector(cell).truth, []
+        self.with_print = _PrintedHexDetector(cell)
+
+    def detect(self, rgb):
+        return self.plain.detect(rgb)
+
+    def tiled(self, zoom, max_box_px):
+        self.tiled_calls.append((zoom, max_box_px))
+        return self.with_print
+
+
+def test_the_views_of_the_tiled_phases_are_detected_through_the_tiles():
+    from activescrew.mapping.scan import MapConfig, PackMapper
+    from activescrew.mapping.simulation import plan_for_cell
+    from activescrew.sim import SimCell
+
+    with SimCell(SEED) as cell:
+        looking_down = np.diag([1.0, -1.0, -1.0, 1.0])  # camera z along -z of the base
+        looking_down[:3, 3] = _PrintedHexDetector.SPOT + [0.0, 0.0, 0.4]
+        cell.teleport_camera(looking_down, check_collisions=False)
+        counts = {}
+        for phases in ((), ("look_past",), ("scan", "look_past")):
+            detector = _TileAwareTruth(cell)
+            config = MapConfig(tiled_phases=phases, tile_zoom=2.0, tile_max_box_px=30.0)
+            mapper = PackMapper(detector, cell.camera, cell.arm, plan_for_cell(cell, config), config)
+            assert detector.tiled_calls == ([(2.0, 30.0)] if phases else [])
+            for phase in ("scan", "look_past", "gap"):
+                mapper._capture_view(phase)
+            counts[phases] = [view["detections"] for view in mapper.views]
+        truth_only = PackMapper(_PrintedHexDetector(cell), cell.camera, cell.arm, plan_for_cell(cell))
+    assert truth_only.tiled_detector is None  # a detector without ``tiled``: no tiles, whatever the phases
+    plain = counts[()]
+    assert plain[0] == plain[1] == plain[2]  # the same frame three times
+    assert counts[("look_past",)] == [plain[0], plain[0] + 1, plain[0]]  # only look_past has the print
+    assert counts[("scan", "look_past")] == [plain[0] + 1, plain[0] + 1, plain[0]]
+    with pytest.raises(ValueError, match=r"tiled_phases: \['align'\] not among"):
+        MapConfig(tiled_phases=("align",))

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
@@ -15,6 +15,9 @@ from torch import nn
 
 from activescrew.detection.models import YOLOX, fused_for_inference
 from activescrew.detection.postprocess import ChannelOrder, boxes_to_original, letterbox, postprocess
+
+if TYPE_CHECKING:
+    from activescrew.detection.tiled import TiledDetector
 
 Precision = Literal["fp32", "bf16"]
 
@@ -233,3 +236,10 @@ class Detector:
     def detect(self, rgb: np.ndarray) -> DetectionResult:
         """Detect in one H x W x 3 uint8 RGB image; boxes in its pixels."""
         return self.detect_batch([rgb])[0]
+
+    def tiled(self, zoom: float = 1.75, max_box_px: float = 40.0) -> TiledDetector:
+        """This detector on the whole frame and on overlapping tiles zoomed by ``zoom``, whose boxes up to
+        ``max_box_px`` px join the frame's (a ``detection.tiled.TiledDetector``)."""
+        from activescrew.detection.tiled import TileConfig, TiledDetector
+
+        return TiledDetector(self, TileConfig(zoom=zoom, max_box_px=max_box_px))

@@ -158,6 +158,10 @@ class VerifiedDetector:
     def detect(self, rgb: NDArray[np.uint8]) -> Any:
         raise TypeError("VerifiedDetector needs the depth image: call detect_rgbd(rgb, depth_m)")
 
+    def tiled(self, zoom: float = 1.75, max_box_px: float = 40.0) -> VerifiedDetector:
+        """The same verifier over ``detector.tiled(zoom, max_box_px)`` (the detector must have ``tiled``)."""
+        return VerifiedDetector(self.detector.tiled(zoom, max_box_px), self.verifier)
+
     def detect_rgbd(self, rgb: NDArray[np.uint8], depth_m: NDArray[np.floating]) -> VerifiedDetections:
         det = self.detector.detect(rgb)
         cls, score = self.verifier.most_likely(rgb, depth_m, det)

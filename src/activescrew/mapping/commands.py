@@ -46,6 +46,11 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
                         help="after the look-past views, at most N views at gaps in the screw patterns (three "
                              "screws on one plane at a right angle predict a fourth that the map lacks), each "
                              f"from the side the captured depth leaves most open (default {gap_default}; 0 = off)")
+    tiled_default = ",".join(MapConfig().tiled_phases) or "none"
+    parser.add_argument("--tiled-phases", default=tiled_default, metavar="PHASES",
+                        help="views whose network detection also runs on four overlapping tiles zoomed 1.75x "
+                             "(small, steeply seen heads): a comma list of scan, look_past, gap, confirm, or none "
+                             f"(default {tiled_default}; no effect with --truth-detector)")
     parser.add_argument("--no-occluded-box-fit", action="store_true",
                         help="place every head by its box centre, also where a part in front cuts the box short "
                              "(default: such heads are placed by the box edges left uncut)")
@@ -63,6 +68,29 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", dest="json_out", help="write map.json here (the plan with --plan-only)")
     parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder (plan.json and "
                                          "plan.png with --plan-only)")
+
+
+def parse_tiled_phases(text: str) -> tuple[str, ...]:
+    """``--tiled-phases``: 'none' or a comma list of the phases in ``mapping.scan.TILED_PHASES``."""
+    from activescrew.mapping.scan import TILED_PHASES
+
+    if text.strip().lower() == "none":
+        return ()
+    phases = tuple(p.strip() for p in text.split(",") if p.strip())
+    unknown = [p for p in phases if p not in TILED_PHASES]
+    if unknown or not phases:
+        raise SystemExit(
+            f"--tiled-phases {text!r}: {', '.join(unknown) or 'empty'} is not a phase; give 'none' or a comma "
+            f"list of {', '.join(TILED_PHASES)}"
+        )
+    return phases
+
+
+def _tiles_label(config: Any) -> str:
+    """What the detector label adds for the zoomed tiles of ``config`` (MapConfig)."""
+    if not config.tiled_phases or config.tile_zoom <= 1:
+        return ""
+    return f", zoomed tiles ({config.tile_zoom:g}x) in the {', '.join(config.tiled_phases)} views"
 
 
 def add_verifier_options(parser: argparse.ArgumentParser) -> None:
@@ -239,6 +267,7 @@ def run_map(args: argparse.Namespace) -> int:
         raise SystemExit(f"--confirm-views must be >= 0, got {args.confirm_views}")
     if args.gap_views < 0:
         raise SystemExit(f"--gap-views must be >= 0, got {args.gap_views}")
+    tiled_phases = parse_tiled_phases(args.tiled_phases)
     if args.plan_only and args.record:
         raise SystemExit("--record: --plan-only captures no views to record")
     config = MapConfig(
@@ -248,6 +277,7 @@ def run_map(args: argparse.Namespace) -> int:
         plane_behind=not args.no_plane_behind,
         confirm=replace(MapConfig().confirm, views=args.confirm_views),
         pattern=replace(MapConfig().pattern, views=args.gap_views),
+        tiled_phases=tiled_phases,
     )
     config = replace(config, loop=replace(config.loop, refine_boxes=not args.no_box_refinement))
     if args.sim:
@@ -289,6 +319,7 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
             from activescrew.active.commands import load_detector
 
             detector, label = with_verifier(args, *load_detector(args.weights, args.conf, args.flip_tta))
+            label += _tiles_label(config)
         refiner, _ = load_box_refiner(args)
         result, truth = map_simulated_pack(
             cell, detector, config, progress=print, box_refiner=refiner, patches=patches
@@ -387,6 +418,7 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
     print(limits.describe())
     if not args.plan_only:  # before connecting: a bad path fails with the arm untouched
         detector, label = with_verifier(args, *load_detector(args.weights, args.conf, args.flip_tta))
+        label += _tiles_label(config)
         refiner, _ = load_box_refiner(args)
     arm = make_arm(args.host, args.hand_eye, limits, args.tcp_offset_m)
     camera = recorded(RealSenseCamera(RealSenseConfig(serial=args.serial)), args.record, arm)

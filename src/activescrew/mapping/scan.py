@@ -86,6 +86,9 @@ log = logging.getLogger(__name__)
 PHASES = ("scan", "align", "revisit", "look_past", "gap", "confirm")
 
 
+TILED_PHASES = ("scan", "look_past", "gap", "confirm")  # the view kinds whose detection may be tiled
+
+
 @dataclass(frozen=True)
 class MapConfig:
     """The whole-pack run."""
@@ -128,8 +131,23 @@ class MapConfig:
     retrace_chunk_steps: int = 10
     depth_stride: int = 4  # keep every n-th depth pixel of each view for negative evidence
     turn_cost_m_per_rad: float = 0.2  # unscrewing order: cost of an approach-direction change, m/rad
+    # views of these phases are also detected in overlapping tiles zoomed by ``tile_zoom`` (a network
+    # detector's ``tiled``): heads seen steeply are 5-16 px boxes that the network finds more often in
+    # the tiles; of "scan", "look_past", "gap", "confirm"; empty, or a zoom of 1: off. Only the gap views
+    # by default: in the look-past and confirmation views the tiles' false boxes cost more than their
+    # finds (docs/mapping-history.md)
+    tiled_phases: tuple[str, ...] = ("gap",)
+    tile_zoom: float = 1.75  # each tile spans 1/zoom of the frame's width and height, -
+    tile_max_box_px: float = 40.0  # boxes from the tiles are kept only up to this longer side, px
 
     def __post_init__(self) -> None:
+        unknown = sorted(set(self.tiled_phases) - set(TILED_PHASES))
+        if unknown:
+            raise ValueError(f"MapConfig.tiled_phases: {unknown} not among {TILED_PHASES}")
+        if self.tile_zoom < 1 or self.tile_max_box_px <= 0:
+            raise ValueError(
+                f"MapConfig: need tile_zoom >= 1 and tile_max_box_px > 0, got {self.tile_zoom}, {self.tile_max_box_px}"
+            )
         if not 0 <= self.min_head_height_m < self.max_head_height_m:
             raise ValueError(
                 f"MapConfig: need 0 <= min_head_height_m < max_head_height_m, got "
@@ -337,11 +355,18 @@ class PackMapper:
         box_refiner: BoxRefiner | None = None,
     ) -> None:
         self.detector = detector
+        self.config = config or MapConfig()
+        # the same detector on zoomed tiles as well, for the phases in config.tiled_phases (None: a
+        # detector without ``tiled``, such as the simulator-truth double, or the tiles are off)
+        make_tiled = getattr(detector, "tiled", None)
+        use_tiles = bool(self.config.tiled_phases) and self.config.tile_zoom > 1
+        self.tiled_detector: ScrewDetector | None = (
+            make_tiled(self.config.tile_zoom, self.config.tile_max_box_px) if use_tiles and make_tiled else None
+        )
         self.box_refiner = box_refiner
         self.camera = camera
         self.meter = _MotionMeter(arm)
         self.plan = plan
-        self.config = config or MapConfig()
         self.limits = limits or SafetyLimits()
         self.change_base = change_base
         self.progress = progress or (lambda message: log.info("%s", message))
@@ -824,7 +849,10 @@ class PackMapper:
             frame.T_base_camera if frame.T_base_camera is not None else self.meter.camera_pose(), float
         )
         t1 = time.perf_counter()
-        detections = detect_frame(self.detector, frame)
+        detector = self.detector
+        if self.tiled_detector is not None and phase in self.config.tiled_phases:
+            detector = self.tiled_detector
+        detections = detect_frame(detector, frame)
         t2 = time.perf_counter()
         view_id = self._new_view(phase, frame, T, len(detections))
         for i, box in enumerate(detections.boxes_xyxy):
