@@ -133,10 +133,10 @@ class MapConfig:
     turn_cost_m_per_rad: float = 0.2  # unscrewing order: cost of an approach-direction change, m/rad
     # views of these phases are also detected in overlapping tiles zoomed by ``tile_zoom`` (a network
     # detector's ``tiled``): heads seen steeply are 5-16 px boxes that the network finds more often in
-    # the tiles; of "scan", "look_past", "gap", "confirm"; empty, or a zoom of 1: off. Only the gap views
-    # by default: in the look-past and confirmation views the tiles' false boxes cost more than their
-    # finds (docs/mapping-history.md)
-    tiled_phases: tuple[str, ...] = ("gap",)
+    # the tiles; of "scan", "look_past", "gap", "confirm"; empty, or a zoom of 1: off. The scan and gap
+    # views by default: in the look-past and confirmation views the tiles' false boxes cost more than
+    # their finds (docs/mapping.md, "This version's figures")
+    tiled_phases: tuple[str, ...] = ("scan", "gap")
     tile_zoom: float = 1.75  # each tile spans 1/zoom of the frame's width and height, -
     tile_max_box_px: float = 40.0  # boxes from the tiles are kept only up to this longer side, px
 
