@@ -78,47 +78,47 @@ class TiledDetector:
         frame's own boxes stay as they are; a tile adds only boxes that overlap none of them."""
         height, width = rgb.shape[:2]
         windows = tile_windows(height, width, self.config)
-        crops = [rgb] + [rgb[y0:y1, x0:x1] for x0, y0, x1, y1 in windows]
-        results = self.detector.detect_batch(crops)
-        frame = results[0]
-        boxes, scores, labels = [], [], []
-        for (x0, y0, x1, y1), det in zip(windows, results[1:], strict=True):
-            if len(det) == 0:
-                continue
-            b = det.boxes_xyxy + np.array([x0, y0, x0, y0], np.float32)  # [K, 4] frame px
-            e = self.config.edge_px
-            cut = (
-                ((b[:, 0] < x0 + e) & (x0 > 0))
-                | ((b[:, 1] < y0 + e) & (y0 > 0))
-                | ((b[:, 2] > x1 - e) & (x1 < width))
-                | ((b[:, 3] > y1 - e) & (y1 < height))
-            )
-            small = np.maximum(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]) <= self.config.max_box_px
-            keep = small & ~cut & (det.scores >= self.config.min_score)
-            boxes.append(b[keep])
-            scores.append(det.scores[keep])
-            labels.append(det.labels[keep])
-        if not boxes or sum(len(s) for s in scores) == 0:
+        frame, *tiles = self.detector.detect_batch([rgb] + [rgb[y0:y1, x0:x1] for x0, y0, x1, y1 in windows])
+        kept = [self._kept_tile_boxes(det, window, height, width) for window, det in zip(windows, tiles, strict=True)]
+        tile_boxes = torch.from_numpy(np.concatenate([b for b, _, _ in kept]).reshape(-1, 4))  # [T, 4] frame px
+        if len(tile_boxes) == 0:
             return frame
-        tile_boxes = torch.from_numpy(np.concatenate(boxes).astype(np.float32).reshape(-1, 4))  # [T, 4]
-        tile_scores = torch.from_numpy(np.concatenate(scores).astype(np.float32))  # [T]
-        tile_labels = torch.from_numpy(np.concatenate(labels).astype(np.int64))  # [T]
-        keep_idx = batched_nms(tile_boxes, tile_scores, tile_labels, float(self.detector.nms_iou))  # tiles overlap
-        tile_boxes, tile_scores, tile_labels = tile_boxes[keep_idx], tile_scores[keep_idx], tile_labels[keep_idx]
-        if len(frame):
+        tile_scores = torch.from_numpy(np.concatenate([s for _, s, _ in kept]))  # [T]
+        tile_labels = torch.from_numpy(np.concatenate([c for _, _, c in kept]))  # [T]
+        keep = batched_nms(tile_boxes, tile_scores, tile_labels, float(self.detector.nms_iou))  # tiles overlap
+        frame_boxes = np.asarray(frame.boxes_xyxy, np.float32).reshape(-1, 4)  # [K, 4]
+        if len(frame_boxes):
             # a head the frame found keeps the frame's box (the localisation was tuned on those); any
             # overlap with a frame box, of either class, means the frame has that head
-            frame_boxes = torch.from_numpy(np.asarray(frame.boxes_xyxy, np.float32).reshape(-1, 4))
-            new = box_iou(tile_boxes, frame_boxes).amax(dim=1) <= self.config.new_head_max_iou
-            tile_boxes, tile_scores, tile_labels = tile_boxes[new], tile_scores[new], tile_labels[new]
-        all_boxes = np.concatenate([np.asarray(frame.boxes_xyxy, np.float32).reshape(-1, 4), tile_boxes.numpy()])
-        all_scores = np.concatenate([np.asarray(frame.scores, np.float32), tile_scores.numpy()])
-        all_labels = np.concatenate([np.asarray(frame.labels, np.int64), tile_labels.numpy()])
-        order = np.argsort(-all_scores, kind="stable")[: int(self.detector.max_detections)]
+            new = box_iou(tile_boxes[keep], torch.from_numpy(frame_boxes)).amax(dim=1) <= self.config.new_head_max_iou
+            keep = keep[new]
+        boxes = np.concatenate([frame_boxes, tile_boxes[keep].numpy()])
+        scores = np.concatenate([np.asarray(frame.scores, np.float32), tile_scores[keep].numpy()])
+        labels = np.concatenate([np.asarray(frame.labels, np.int64), tile_labels[keep].numpy()])
+        order = np.argsort(-scores, kind="stable")[: int(self.detector.max_detections)]
         names = self.class_names
         return DetectionResult(
-            boxes_xyxy=all_boxes[order],
-            scores=all_scores[order],
-            labels=all_labels[order],
-            class_names=[names[int(i)] for i in all_labels[order]],
+            boxes_xyxy=boxes[order],
+            scores=scores[order],
+            labels=labels[order],
+            class_names=[names[int(i)] for i in labels[order]],
         )
+
+    def _kept_tile_boxes(
+        self, det: DetectionResult, window: tuple[int, int, int, int], height: int, width: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One tile's boxes (frame px, float32), scores and labels that may join the frame's: small, not
+        cut by a tile edge inside the frame, scoring at least ``min_score``."""
+        x0, y0, x1, y1 = window
+        b = np.asarray(det.boxes_xyxy, np.float32).reshape(-1, 4) + np.array([x0, y0, x0, y0], np.float32)  # [K, 4]
+        e = self.config.edge_px
+        cut = (
+            ((b[:, 0] < x0 + e) & (x0 > 0))
+            | ((b[:, 1] < y0 + e) & (y0 > 0))
+            | ((b[:, 2] > x1 - e) & (x1 < width))
+            | ((b[:, 3] > y1 - e) & (y1 < height))
+        )
+        small = np.maximum(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]) <= self.config.max_box_px
+        scores = np.asarray(det.scores, np.float32).reshape(-1)
+        keep = small & ~cut & (scores >= self.config.min_score)
+        return b[keep], scores[keep], np.asarray(det.labels, np.int64).reshape(-1)[keep]

@@ -86,7 +86,8 @@ log = logging.getLogger(__name__)
 PHASES = ("scan", "align", "revisit", "look_past", "gap", "confirm")
 
 
-TILED_PHASES = ("scan", "look_past", "gap", "confirm")  # the view kinds whose detection may be tiled
+# the view kinds whose detection may be tiled: every kind but the active loop's own views
+TILED_PHASES = tuple(phase for phase in PHASES if phase not in ("align", "revisit"))
 
 
 @dataclass(frozen=True)
