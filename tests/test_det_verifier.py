@@ -196,6 +196,49 @@ def test_samples_label_each_box_by_its_truth_class_or_background(tmp_path):
         build_verifier_samples(BrightBlobDetector(), images, bad, progress=False)
 
 
+class SmallBlobNetwork:
+    """A stand-in network (``detect_batch``) that boxes bright blobs only when they are at least
+    ``min_input_px`` wide at its 640-px input scale: the 10-18 px discs only in zoomed tiles."""
+
+    nms_iou = 0.45
+    max_detections = 100
+    class_names = ["hex_screw", "hex_nut"]
+
+    def __init__(self, min_input_px: float = 150.0) -> None:
+        self.min_input_px = min_input_px
+
+    def detect_batch(self, images):
+        out = []
+        for img in images:
+            scale = 640 / max(img.shape[:2])
+            n, _, stats, _ = cv2.connectedComponentsWithStats((img[..., 0] > 128).astype(np.uint8))
+            boxes = [[x, y, x + w, y + h] for x, y, w, h, _ in stats[1:n] if max(w, h) * scale >= self.min_input_px]
+            out.append(result(boxes, [0.5] * len(boxes), ["hex_screw"] * len(boxes)))
+        return out
+
+    def detect(self, rgb):
+        return self.detect_batch([rgb])[0]
+
+
+def test_samples_take_in_the_boxes_that_zoomed_tiles_add(tmp_path):
+    write_two_disc_dataset(tmp_path / "d", 3, seed=5)
+    from activescrew.detection.refiner_train import read_rgbd_dataset
+
+    images = read_rgbd_dataset(tmp_path / "d", 0.0)
+    network = SmallBlobNetwork()
+    frame_only = build_verifier_samples(network, images, VerifierTrainConfig(data=("x",), verifier=SMALL), False)
+    assert len(frame_only["labels"]) == 0  # the whole frame shows no disc large enough
+    tiled_cfg = VerifierTrainConfig(data=("x",), verifier=SMALL, tile_zoom=1.75)
+    tiled = build_verifier_samples(network, images, tiled_cfg, progress=False)
+    # each image's raised disc (the screw) and painted one, each once although several tiles hold it
+    assert sorted(tiled["labels"].tolist()) == [0, 0, 0, 1, 1, 1]
+    assert VerifierTrainConfig.from_json(tiled_cfg.to_json()) == tiled_cfg
+    with pytest.raises(ValueError, match="detect_batch"):
+        build_verifier_samples(BrightBlobDetector(), images, tiled_cfg, progress=False)
+    with pytest.raises(ValueError, match="tile_zoom"):
+        VerifierTrainConfig(data=("x",), tile_zoom=0.5)
+
+
 def test_training_learns_what_the_detector_cannot_see_and_resumes_exactly(tmp_path):
     write_two_disc_dataset(tmp_path / "train", 40, seed=0)
     write_two_disc_dataset(tmp_path / "val", 12, seed=1)
@@ -213,6 +256,18 @@ def test_training_learns_what_the_detector_cannot_see_and_resumes_exactly(tmp_pa
     p = verifier.probabilities(rgb, depth, result(boxes, [0.5, 0.5], ["hex_screw", "hex_screw"]))
     assert p[0, 1] > p[1, 1] + 0.2, p  # the raised disc is the screw
     assert (tmp_path / "run" / "history.csv").is_file()
+
+    # fine-tuning starts from the given verifier: with no learning rate its weights stay those
+    tuned_cfg = replace(cfg, out=str(tmp_path / "tuned"), init=str(tmp_path / "run" / "best"), lr=0.0, epochs=1)
+    train_verifier(tuned_cfg, detector=detector, progress=False)
+    start, _ = load_verifier(tmp_path / "run" / "best")
+    tuned, meta = load_verifier(tmp_path / "tuned" / "last")
+    assert meta["init"] == str(tmp_path / "run" / "best")
+    for (name, a_), (_, b_) in zip(start.named_parameters(), tuned.named_parameters(), strict=True):
+        assert torch.equal(a_, b_), name
+    with pytest.raises(ValueError, match="input layout"):
+        other = replace(tuned_cfg, out=str(tmp_path / "other"), verifier=replace(SMALL, crop_px=24))
+        train_verifier(other, detector=detector, progress=False)
 
     # killed after epoch 3, then resumed: the same weights as the uninterrupted run
     short = replace(cfg, out=str(tmp_path / "run2"))
@@ -236,6 +291,10 @@ def test_cli_names_what_is_missing(tmp_path):
         main(["train-verifier", "--resume", str(tmp_path / "nothing")])
     with pytest.raises(SystemExit, match="nothing.json"):
         main(["train-verifier", "--data", str(tmp_path), "--weights", str(tmp_path / "nothing.safetensors")])
+    with pytest.raises(SystemExit, match="nothing"):
+        main(["train-verifier", "--data", str(tmp_path), "--init", str(tmp_path / "nothing")])
+    with pytest.raises(SystemExit, match="tile_zoom must be >= 1"):
+        main(["train-verifier", "--data", str(tmp_path), "--tile-zoom", "0.5"])
 
 
 def test_the_map_options_load_the_verifier_and_refuse_a_wrong_one(tmp_path):

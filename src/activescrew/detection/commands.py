@@ -369,18 +369,45 @@ def run_train_refiner(args: argparse.Namespace) -> int:
 def configure_train_verifier(parser: argparse.ArgumentParser) -> None:
     from activescrew.detection.verifier_config import VerifierTrainConfig
 
-    _add_crop_training_options(parser, VerifierTrainConfig(data=("unused",)), "checked")
+    d = VerifierTrainConfig(data=("unused",))
+    _add_crop_training_options(parser, d, "checked")
+    parser.add_argument("--init", metavar="VERIFIER",
+                        help="fine-tune this verifier checkpoint (e.g. the shipped one, "
+                        "src/activescrew/models/verifier_sim) instead of starting from random weights; "
+                        "its input layout and classes are kept")
+    parser.add_argument("--tile-zoom", type=float, default=d.tile_zoom,
+                        help="> 1: also the boxes that tiles zoomed this much add, as in the map's tiled views "
+                        f"(1.75 there); {d.tile_zoom:g} = the whole frame only")
+
+
+def _verifier_layout(args: argparse.Namespace) -> Any:
+    """The new verifier's VerifierConfig: the --init checkpoint's, or one for the detector's classes."""
+    from activescrew.detection.verifier_config import VerifierConfig
+
+    classes = _detector_classes(args.weights)
+    if args.init is None:
+        return VerifierConfig(class_names=classes)
+    from activescrew.detection.verifier import load_verifier
+
+    layout = load_verifier(args.init)[0].config
+    if list(layout.class_names) != list(classes):
+        raise ValueError(
+            f"--init {args.init} checks the classes {list(layout.class_names)}, the detector gives {list(classes)}"
+        )
+    return layout
 
 
 def run_train_verifier(args: argparse.Namespace) -> int:
-    from activescrew.detection.verifier_config import VerifierConfig, VerifierTrainConfig
+    from activescrew.detection.verifier_config import VerifierTrainConfig
     from activescrew.detection.verifier_train import train_verifier
 
     try:
-        extra = {} if args.resume else {"verifier": VerifierConfig(class_names=_detector_classes(args.weights))}
+        extra = {} if args.resume else {
+            "verifier": _verifier_layout(args), "tile_zoom": args.tile_zoom, "init": args.init,
+        }
+        cfg = _crop_training_config(args, VerifierTrainConfig, "train-verifier", **extra)
     except (FileNotFoundError, ValueError) as exc:
         raise SystemExit(f"train-verifier: {exc}") from None
-    cfg = _crop_training_config(args, VerifierTrainConfig, "train-verifier", **extra)
     try:
         metrics = train_verifier(cfg, resume=args.resume)
     except (FileNotFoundError, ValueError) as exc:

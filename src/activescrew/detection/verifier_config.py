@@ -46,12 +46,19 @@ class VerifierTrainConfig:
     data: tuple[str, ...]  # simulator-format dataset folders to train on
     val_data: tuple[str, ...] = ()  # held-out folders; empty: a seeded val_fraction of the training images
     weights: str | None = None  # detector checkpoint whose boxes are checked; None: the shipped model
+    # verifier checkpoint to start from (fine-tuning; its input layout and classes become ``verifier``);
+    # None: random initialisation
+    init: str | None = None
     out: str = "runs/verifier"  # run folder
     epochs: int = 8  # passes over the training samples
     batch_size: int = 256  # samples per step
     lr: float = 2e-3  # AdamW peak learning rate (linear warm-up over the first epoch, cosine decay)
     weight_decay: float = 1e-4  # AdamW weight decay
     detect_conf: float = 0.05  # every detector box scoring at least this becomes a sample
+    # > 1: the boxes that zoomed tiles add (detection.tiled, as in the map's tiled views) become samples
+    # too, from tiles spanning 1/tile_zoom of the frame; 1 = the whole frame's boxes only, -
+    tile_zoom: float = 1.0
+    tile_max_box_px: float = 40.0  # ...a tile's box joins when its longer side is at most this, px
     match_iou: float = 0.5  # ...labelled with the class of the truth box it overlaps by this IoU, else background
     val_fraction: float = 0.1  # share of training images held out when val_data is empty
     seed: int = 0  # shuffling, flips and the split
@@ -67,6 +74,11 @@ class VerifierTrainConfig:
             raise ValueError("match_iou must be in (0, 1) and val_fraction in [0, 1)")
         if not 0 <= self.detect_conf < 1:
             raise ValueError(f"detect_conf must be in [0, 1), got {self.detect_conf}")
+        if not self.tile_zoom >= 1 or not self.tile_max_box_px > 0:
+            raise ValueError(
+                f"tile_zoom must be >= 1 (1 = no tiles) and tile_max_box_px > 0, got {self.tile_zoom} and "
+                f"{self.tile_max_box_px}"
+            )
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2)

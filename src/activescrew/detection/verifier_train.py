@@ -28,19 +28,43 @@ from activescrew.detection.refiner_train import (
     save_epoch,
     warmup_cosine_lr,
 )
-from activescrew.detection.verifier import DetectionVerifierNet, box_features, build_verifier, save_verifier
+from activescrew.detection.verifier import (
+    DetectionVerifierNet,
+    box_features,
+    build_verifier,
+    load_verifier,
+    save_verifier,
+)
 from activescrew.detection.verifier_config import VerifierTrainConfig
 
 log = logging.getLogger(__name__)
+
+
+def sample_detector(detector: Any, cfg: VerifierTrainConfig) -> Any:
+    """``detector``, or with ``cfg.tile_zoom`` > 1 the same on the whole frame and zoomed tiles (a
+    ``TiledDetector`` keeping tile boxes from ``cfg.detect_conf`` up)."""
+    if cfg.tile_zoom <= 1:
+        return detector
+    from activescrew.detection.tiled import TileConfig, TiledDetector
+
+    if not hasattr(detector, "detect_batch"):
+        raise ValueError(
+            f"tile_zoom {cfg.tile_zoom}: tiles need a network Detector (with detect_batch), got "
+            f"{type(detector).__name__}"
+        )
+    tiles = TileConfig(zoom=cfg.tile_zoom, max_box_px=cfg.tile_max_box_px, min_score=cfg.detect_conf)
+    return TiledDetector(detector, tiles)
 
 
 def build_verifier_samples(
     detector: Any, images: list[RGBDImage], cfg: VerifierTrainConfig, progress: bool = True
 ) -> dict[str, Tensor]:
     """Crops [N, 5, S, S] (float16), box features [N, 3 + C], labels [N] (0 background, 1 + class)
-    and the detector's labels [N] of every detector box scoring at least ``cfg.detect_conf``."""
+    and the detector's labels [N] of every detector box scoring at least ``cfg.detect_conf`` (with
+    ``cfg.tile_zoom`` > 1 also of the boxes its zoomed tiles add)."""
     from tqdm import tqdm
 
+    detector = sample_detector(detector, cfg)
     names = list(cfg.verifier.class_names)
     crops, feats, labels, det_labels = [], [], [], []
     for image in tqdm(images, desc="verifier samples", unit="img", disable=not progress):
@@ -146,6 +170,13 @@ def train_verifier(
 
     torch.manual_seed(cfg.seed)
     net = build_verifier(cfg.verifier)
+    if cfg.init is not None:
+        start_net, _ = load_verifier(cfg.init)
+        if start_net.config != cfg.verifier:
+            raise ValueError(
+                f"init {cfg.init}: its input layout {start_net.config} differs from the run's {cfg.verifier}"
+            )
+        net.load_state_dict(start_net.state_dict())
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n = len(train["labels"])
     per_epoch = math.ceil(n / cfg.batch_size)
@@ -156,6 +187,7 @@ def train_verifier(
     counts = torch.bincount(train["labels"], minlength=1 + len(cfg.verifier.class_names)).tolist()
     meta = {
         "detector": cfg.weights or "shipped model",
+        "init": cfg.init,
         "train_data": list(cfg.data),
         "val_data": list(cfg.val_data),
         "train_samples": n,
