@@ -28,21 +28,14 @@ TARGETS = {"recall": 0.99, "precision": 0.99, "median_position_error_mm": 1.5, "
 
 
 def run_pack(
-    seed: int, weights: str | None, conf: float, look_past_views: int, refiner: Any, flip_tta: bool = False,
-    box_from_view: bool = False, occluded_box_fit: bool = True, plane_behind: bool = True,
-    confirm_views: int | None = None, verifier: Any = None, gap_views: int | None = None,
-    tiled_phases: tuple[str, ...] | None = None,
+    seed: int, weights: str | None, conf: float, config: Any, refiner: Any, flip_tta: bool = False,
+    box_from_view: bool = False, verifier: Any = None,
 ) -> dict[str, Any]:
-    from activescrew.mapping.confirm import ConfirmConfig
-    from activescrew.mapping.scan import MapConfig
+    """Map simulated pack ``seed`` with ``config`` (a MapConfig) and score it against the truth."""
     from activescrew.mapping.simulation import map_simulated_pack, score_map, screws_in_sight
     from activescrew.sim import SimCell
 
     t0 = time.perf_counter()
-    from activescrew.mapping.pattern import PatternConfig
-
-    confirm = ConfirmConfig() if confirm_views is None else ConfirmConfig(views=confirm_views)
-    pattern = PatternConfig() if gap_views is None else PatternConfig(views=gap_views)
     with SimCell(seed) as cell:
         if weights:
             from activescrew.active.commands import load_detector
@@ -64,10 +57,7 @@ def run_pack(
             extent = sim_overview_extent(cell)
             patches = patches_from_box(extent.lo_m, extent.hi_m)
         result, truth = map_simulated_pack(
-            cell, detector, MapConfig(look_past_views=look_past_views, occluded_box_fit=occluded_box_fit,
-                                     plane_behind=plane_behind,
-                                     confirm=confirm, pattern=pattern,
-                                     tiled_phases=MapConfig().tiled_phases if tiled_phases is None else tiled_phases),
+            cell, detector, config,
             box_refiner=refiner, patches=patches,
         )
         wall_s = time.perf_counter() - t0
@@ -116,7 +106,7 @@ def package_versions() -> dict[str, str]:
 
 def main(argv: list[str] | None = None) -> int:
     from activescrew.active.commands import fixed
-    from activescrew.mapping.scan import MapConfig
+    from activescrew.mapping.commands import add_strategy_options, strategy_config
 
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -125,10 +115,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--first-seed", type=int, default=10_000, help="first pack seed (10000, held out)")
     parser.add_argument("--weights", help="detector checkpoint; default: the simulator-truth detector double")
     parser.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold (0.25)")
-    look_past_default = MapConfig().look_past_views
-    parser.add_argument("--look-past-views", type=int, default=look_past_default,
-                        help=f"at most this many look-past views per pack ({look_past_default}, the "
-                             "MapConfig default; 0 = off)")
     parser.add_argument("--box-refiner", help="box-refiner checkpoint or 'depth' (default: the shipped refiner)")
     parser.add_argument("--flip-tta", action="store_true", help="also detect in the mirrored frame (map default: off)")
     parser.add_argument("--pack-box-from-view", action="store_true",
@@ -136,24 +122,7 @@ def main(argv: list[str] | None = None) -> int:
                              "pack (`map --pack-box view`), not over the pack's true surfaces")
     parser.add_argument("--threads", type=int,
                         help="torch CPU threads (default: torch's); maps differ in detail between thread counts")
-    parser.add_argument("--no-occluded-box-fit", action="store_true",
-                        help="place every head by its box centre (map default: boxes cut short by a part in "
-                             "front place the head by their uncut edges)")
-    parser.add_argument("--no-plane-behind", action="store_true",
-                        help="keep the first background plane where the head's depth lies under it (map "
-                             "default: such heads are placed on a plane fitted behind it)")
-    gap_default = MapConfig().pattern.views
-    parser.add_argument("--gap-views", type=int, default=gap_default,
-                        help=f"at most this many views at gaps in the screw patterns ({gap_default}, the map "
-                             "default; 0 = off)")
-    confirm_default = MapConfig().confirm.views
-    parser.add_argument("--confirm-views", type=int, default=confirm_default, metavar="N",
-                        help=f"at most N closer views of sightings too weak for the map ({confirm_default}, the "
-                             "map default; 0 = off)")
-    tiled_default = ",".join(MapConfig().tiled_phases) or "none"
-    parser.add_argument("--tiled-phases", default=tiled_default, metavar="PHASES",
-                        help=f"views detected on zoomed tiles as well ({tiled_default}, the map default; 'none' "
-                             "= off; the network only)")
+    add_strategy_options(parser)  # `map`'s, with its defaults
     verifier_group = parser.add_mutually_exclusive_group()
     verifier_group.add_argument("--verifier", help="detection-verifier checkpoint for the network's boxes (default: "
                                                    "the shipped one; the truth double's boxes are not checked)")
@@ -163,19 +132,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.packs < 1:
         parser.error(f"--packs must be >= 1, got {args.packs}")
-    if args.look_past_views < 0:
-        parser.error(f"--look-past-views must be >= 0, got {args.look_past_views}")
     if not 0.0 <= args.conf <= 1.0:
         parser.error(f"--conf must be in [0, 1], got {args.conf}")
-    if args.confirm_views < 0:
-        parser.error(f"--confirm-views must be >= 0, got {args.confirm_views}")
-    if args.gap_views < 0:
-        parser.error(f"--gap-views must be >= 0, got {args.gap_views}")
     if args.threads is not None and args.threads < 1:
         parser.error(f"--threads must be at least 1, got {args.threads}")
-    from activescrew.mapping.commands import parse_tiled_phases
-
-    tiled_phases = parse_tiled_phases(args.tiled_phases)
+    config = strategy_config(args)
+    tiled_phases = config.tiled_phases
     import torch
 
     if args.threads:
@@ -199,9 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for i in range(args.packs):
         row = run_pack(
-            args.first_seed + i, args.weights, args.conf, args.look_past_views, refiner, args.flip_tta,
-            args.pack_box_from_view, not args.no_occluded_box_fit, not args.no_plane_behind, args.confirm_views,
-            verifier, args.gap_views, tiled_phases,
+            args.first_seed + i, args.weights, args.conf, config, refiner, args.flip_tta, args.pack_box_from_view,
+            verifier,
         )
         rows.append(row)
         print(
@@ -288,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.json_out).write_text(
             json.dumps({"detector": label, "box_refiner": refiner_label, "torch_threads": torch.get_num_threads(),
                         "packages": packages,
-                        "occluded_box_fit": not args.no_occluded_box_fit,
+                        "look_past_views": args.look_past_views, "occluded_box_fit": not args.no_occluded_box_fit,
                         "plane_behind": not args.no_plane_behind, "confirm_views": args.confirm_views,
                         "gap_views": args.gap_views, "tiled_phases": list(tiled_phases),
                         "verifier": verifier_label,

@@ -315,6 +315,12 @@ def test_onnx_export_parity_dynamic_batch_and_detector(tmp_path: Path) -> None:
     torch.testing.assert_close(quiet(x), got, rtol=0, atol=1e-5)
     det = Detector.from_checkpoint(path)
     assert det.input_size == (96, 128) and det.channel_order == "bgr"
+    spin_entry = "session.intra_op.allow_spinning"
+    assert det.model.session.get_session_options().get_session_config_entry(spin_entry) == "0"  # a Detector's sleep
+    spinning = Detector.from_checkpoint(path, allow_spinning=True)
+    assert spinning.model.allow_spinning and not det.model.allow_spinning
+    with pytest.raises(Exception, match=spin_entry):  # not set: ONNX Runtime's spinning default
+        spinning.model.session.get_session_options().get_session_config_entry(spin_entry)
     assert len(det.detect(np.zeros((50, 60, 3), np.uint8))) == 0
     with pytest.raises(ValueError, match="multiples of 32"):
         export_onnx(model, tmp_path / "bad.onnx", input_size=(100, 100))

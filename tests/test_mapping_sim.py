@@ -130,6 +130,64 @@ def test_unknown_tiled_phases_are_refused_by_name():
     assert parse_tiled_phases(" gap, scan ") == ("gap", "scan")
 
 
+
+def _strategy_parser():
+    import argparse
+
+    from activescrew.mapping.commands import add_strategy_options
+
+    parser = argparse.ArgumentParser()
+    add_strategy_options(parser)
+    return parser
+
+
+def test_the_strategy_options_default_to_the_map_config_and_set_its_fields():
+    from dataclasses import replace
+
+    from activescrew.mapping.commands import strategy_config
+    from activescrew.mapping.scan import MapConfig
+
+    parser = _strategy_parser()
+    assert strategy_config(parser.parse_args([])) == MapConfig()
+    args = parser.parse_args(["--look-past-views", "3", "--gap-views", "0", "--tiled-phases", "none",
+                              "--confirm-views", "2", "--no-plane-behind", "--no-occluded-box-fit"])
+    config = strategy_config(args, MapConfig(revisit=False))
+    assert (config.look_past_views, config.pattern.views, config.tiled_phases, config.confirm.views) == (3, 0, (), 2)
+    assert not config.plane_behind and not config.occluded_box_fit and not config.revisit
+    default = MapConfig()  # the rest of each sub-config kept
+    assert replace(config.pattern, views=default.pattern.views) == default.pattern
+    assert replace(config.confirm, views=default.confirm.views) == default.confirm
+
+
+def test_the_mapping_benchmark_takes_the_maps_strategy_options(monkeypatch):
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "mapping.py"
+    spec = importlib.util.spec_from_file_location("mapping_benchmark", script)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def run_pack(seed, weights, conf, config, *args, **kwargs):
+        seen.append(config)
+        raise Stop
+
+    monkeypatch.setattr(module, "run_pack", run_pack)
+    with pytest.raises(Stop):
+        module.main(["--packs", "1", "--gap-views", "2", "--tiled-phases", "gap", "--no-plane-behind"])
+    expected = _strategy_parser().parse_args(["--gap-views", "2", "--tiled-phases", "gap", "--no-plane-behind"])
+    from activescrew.mapping.commands import strategy_config
+
+    assert seen == [strategy_config(expected)]
+    with pytest.raises(SystemExit, match="--confirm-views must be >= 0, got -1"):
+        module.main(["--packs", "1", "--confirm-views", "-1"])
+
+
 def test_screws_under_a_busbar_are_out_of_sight_and_scored_apart():
     from activescrew.mapping.simulation import score_map, screws_in_sight
     from activescrew.sim import SimCell

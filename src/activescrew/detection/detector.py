@@ -51,6 +51,7 @@ class OnnxModel:
         if not allow_spinning:
             options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.path = Path(path)
+        self.allow_spinning = allow_spinning
         self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
         self.input_name = self.session.get_inputs()[0].name
         batch = self.session.get_inputs()[0].shape[0]
@@ -127,7 +128,10 @@ class Detector:
     def from_checkpoint(cls, path: str | os.PathLike[str], **overrides: Any) -> Detector:
         """From our checkpoint (stem, ``.safetensors`` or ``.json``) or an ``.onnx`` from ``export_onnx``.
 
-        ``overrides`` go to the constructor (e.g. ``conf_threshold``, ``device``, ``precision``).
+        ``overrides`` go to the constructor (e.g. ``conf_threshold``, ``device``, ``precision``); for an
+        ``.onnx`` also ``num_threads`` and ``allow_spinning`` (default False: ONNX Runtime's threads sleep
+        after each call, so they leave the cores to the rendering, plane fits and arm control between
+        detections, as the map's loop needs; True spins as ONNX Runtime's own default does).
         """
         p = Path(path)
         model: nn.Module | OnnxModel
@@ -137,7 +141,8 @@ class Detector:
             if not p.is_file():
                 raise FileNotFoundError(f"ONNX model {p} not found")
             meta = read_onnx_meta(p)
-            model = OnnxModel(p, num_threads=overrides.pop("num_threads", None))
+            model = OnnxModel(p, num_threads=overrides.pop("num_threads", None),
+                              allow_spinning=overrides.pop("allow_spinning", False))
             if "class_names" not in meta:
                 raise ValueError(f"{p}: no activescrew metadata (class names); export it with export_onnx")
         else:

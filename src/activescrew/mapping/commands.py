@@ -12,7 +12,6 @@ from typing import Any
 
 def configure_map(parser: argparse.ArgumentParser) -> None:
     from activescrew.active.commands import add_box_refiner_options, add_cell_options, add_detector_options
-    from activescrew.mapping.scan import MapConfig
 
     add_cell_options(parser, "map the pack")
     # off: in the map's many oblique scan views the mirrored pass's extra boxes cost precision
@@ -36,6 +35,22 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="simulated pack (0)")
     parser.add_argument("--no-revisit", action="store_true", help="do not revisit screws seen only obliquely")
+    add_strategy_options(parser)
+    parser.add_argument("--plan-only", action="store_true",
+                        help="plan the scan, print its viewpoints, write plan.json and plan.png (--report) or "
+                             "the plan (--json), and stop: the arm does not move and no detector is loaded (the "
+                             "real cell connects to read the arm's pose, and with --pack-box view one frame)")
+    parser.add_argument("--json", dest="json_out", help="write map.json here (the plan with --plan-only)")
+    parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder (plan.json and "
+                                         "plan.png with --plan-only)")
+
+
+def add_strategy_options(parser: argparse.ArgumentParser) -> None:
+    """The options that choose the map's views and how heads are placed, shared by `map` and
+    benchmarks/mapping.py: --look-past-views, --gap-views, --tiled-phases, --confirm-views,
+    --no-occluded-box-fit, --no-plane-behind (defaults: MapConfig's)."""
+    from activescrew.mapping.scan import MapConfig
+
     look_past_default = MapConfig().look_past_views
     parser.add_argument("--look-past-views", type=int, default=look_past_default, metavar="N",
                         help="after the scan, at most N views past cables and busbars at surface parts no view "
@@ -61,13 +76,29 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--confirm-views", type=int, default=confirm_default, metavar="N",
                         help="at the end, at most N closer views of sightings too weak for the map, each from the "
                              f"direction of its best detection (default {confirm_default}; 0 = off)")
-    parser.add_argument("--plan-only", action="store_true",
-                        help="plan the scan, print its viewpoints, write plan.json and plan.png (--report) or "
-                             "the plan (--json), and stop: the arm does not move and no detector is loaded (the "
-                             "real cell connects to read the arm's pose, and with --pack-box view one frame)")
-    parser.add_argument("--json", dest="json_out", help="write map.json here (the plan with --plan-only)")
-    parser.add_argument("--report", help="write map.json, map.png and plan.json into this folder (plan.json and "
-                                         "plan.png with --plan-only)")
+
+
+def strategy_config(args: argparse.Namespace, base: Any = None) -> Any:
+    """``base`` (a MapConfig; default MapConfig()) with the options of `add_strategy_options` applied,
+    or SystemExit naming a bad value."""
+    from dataclasses import replace
+
+    from activescrew.mapping.scan import MapConfig
+
+    base = MapConfig() if base is None else base
+    for option, value in (("--look-past-views", args.look_past_views), ("--gap-views", args.gap_views),
+                          ("--confirm-views", args.confirm_views)):
+        if value < 0:
+            raise SystemExit(f"{option} must be >= 0, got {value}")
+    return replace(
+        base,
+        look_past_views=args.look_past_views,
+        occluded_box_fit=not args.no_occluded_box_fit,
+        plane_behind=not args.no_plane_behind,
+        confirm=replace(base.confirm, views=args.confirm_views),
+        pattern=replace(base.pattern, views=args.gap_views),
+        tiled_phases=parse_tiled_phases(args.tiled_phases),
+    )
 
 
 def parse_tiled_phases(text: str) -> tuple[str, ...]:
@@ -261,24 +292,9 @@ def run_map(args: argparse.Namespace) -> int:
     check_detector_options(args)
     check_seed(args)
     check_output_paths(json_out=args.json_out, report=args.report)
-    if args.look_past_views < 0:
-        raise SystemExit(f"--look-past-views must be >= 0, got {args.look_past_views}")
-    if args.confirm_views < 0:
-        raise SystemExit(f"--confirm-views must be >= 0, got {args.confirm_views}")
-    if args.gap_views < 0:
-        raise SystemExit(f"--gap-views must be >= 0, got {args.gap_views}")
-    tiled_phases = parse_tiled_phases(args.tiled_phases)
     if args.plan_only and args.record:
         raise SystemExit("--record: --plan-only captures no views to record")
-    config = MapConfig(
-        revisit=not args.no_revisit,
-        look_past_views=args.look_past_views,
-        occluded_box_fit=not args.no_occluded_box_fit,
-        plane_behind=not args.no_plane_behind,
-        confirm=replace(MapConfig().confirm, views=args.confirm_views),
-        pattern=replace(MapConfig().pattern, views=args.gap_views),
-        tiled_phases=tiled_phases,
-    )
+    config = strategy_config(args, MapConfig(revisit=not args.no_revisit))
     config = replace(config, loop=replace(config.loop, refine_boxes=not args.no_box_refinement))
     if args.sim:
         return _run_sim(args, config)
