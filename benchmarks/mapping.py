@@ -137,7 +137,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads is not None and args.threads < 1:
         parser.error(f"--threads must be at least 1, got {args.threads}")
     config = strategy_config(args)
-    tiled_phases = config.tiled_phases
     import torch
 
     if args.threads:
@@ -173,12 +172,12 @@ def main(argv: list[str] | None = None) -> int:
     packages = package_versions()
     print(
         f"Whole-pack map, {label}, packs {args.first_seed}..{args.first_seed + args.packs - 1}, "
-        f"look-past views <= {args.look_past_views}, aligned-view boxes: {refiner_label}, planned over "
+        f"look-past views <= {config.look_past_views}, aligned-view boxes: {refiner_label}, planned over "
         f"{'the box measured from an overview frame' if args.pack_box_from_view else 'the true surfaces'}, "
-        f"cut boxes placed {'by their centre' if args.no_occluded_box_fit else 'by their uncut edges'}, "
-        f"heads under their first plane {'left there' if args.no_plane_behind else 'placed on the plane behind'}, "
-        f"confirmation views <= {args.confirm_views}, detection verifier: {verifier_label}, "
-        f"zoomed tiles in {', '.join(tiled_phases) if tiled_phases and args.weights else 'no'} views, "
+        f"cut boxes placed {'by their uncut edges' if config.occluded_box_fit else 'by their centre'}, "
+        f"heads under their first plane {'placed on the plane behind' if config.plane_behind else 'left there'}, "
+        f"confirmation views <= {config.confirm.views}, detection verifier: {verifier_label}, "
+        f"zoomed tiles in {', '.join(config.tiled_phases) if config.tiled_phases and args.weights else 'no'} views, "
         f"{torch.get_num_threads()} torch threads; "
         + ", ".join(f"{k} {v}" for k, v in packages.items()) + "\n"
     )
@@ -249,9 +248,9 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.json_out).write_text(
             json.dumps({"detector": label, "box_refiner": refiner_label, "torch_threads": torch.get_num_threads(),
                         "packages": packages,
-                        "look_past_views": args.look_past_views, "occluded_box_fit": not args.no_occluded_box_fit,
-                        "plane_behind": not args.no_plane_behind, "confirm_views": args.confirm_views,
-                        "gap_views": args.gap_views, "tiled_phases": list(tiled_phases),
+                        "look_past_views": config.look_past_views, "occluded_box_fit": config.occluded_box_fit,
+                        "plane_behind": config.plane_behind, "confirm_views": config.confirm.views,
+                        "gap_views": config.pattern.views, "tiled_phases": list(config.tiled_phases),
                         "verifier": verifier_label,
                         "rows": rows, "summary": summary}, indent=1)
         )

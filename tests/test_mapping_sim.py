@@ -130,7 +130,6 @@ def test_unknown_tiled_phases_are_refused_by_name():
     assert parse_tiled_phases(" gap, scan ") == ("gap", "scan")
 
 
-
 def _strategy_parser():
     import argparse
 
