@@ -452,15 +452,40 @@ def test_a_box_that_takes_in_something_above_the_head_weighs_little():
     # a close aligned view whose box takes in a cable: raised part 12 mm, centre 4.5 mm off
     aligned = replace(obs(p, 0, offset=(0.0045, 0.0, 0.0)), head_height_m=0.012)
     oblique = [replace(obs(p, v, tilt=40.0, azimuth=90.0 * v), head_height_m=0.004) for v in (1, 2, 3)]
-    screw = fuse([aligned, *oblique])[0]
+    # the median rule alone: 12 mm is too tall for a screw as well, and that rule is off here
+    median_rule = FusionConfig(too_tall_screw_factor=1.0)
+    screw = fuse([aligned, *oblique], median_rule)[0]
     assert np.linalg.norm(screw.position_base_m - p) < 0.002
-    off = FusionConfig(tall_head_factor=1.0)
+    off = FusionConfig(tall_head_factor=1.0, too_tall_screw_factor=1.0)
     unweighted = fuse([aligned, *oblique], off)[0]
     assert np.linalg.norm(unweighted.position_base_m - p) > 0.003
     # the same heights everywhere, or a single known height, change nothing
     for height in (0.012, None):
         group = [aligned, *(replace(o, head_height_m=height) for o in oblique)]
-        assert np.allclose(fuse(group)[0].position_base_m, fuse(group, off)[0].position_base_m)
+        assert np.allclose(fuse(group, median_rule)[0].position_base_m, fuse(group, off)[0].position_base_m)
+
+
+def test_a_screw_box_taller_than_a_screw_can_be_weighs_little_even_when_most_boxes_are():
+    p = np.array([0.5, 0.0, 0.1])
+    # three views from above take in the busbar over the head (raised part 10 mm, centre 4.5 mm off): they
+    # are the median, so only the class's height limit (screw_max_head_height_m, 9 mm) speaks against them
+    above = [replace(obs(p, v, tilt=5.0 * v, offset=(0.0045, 0.0, 0.0)), head_height_m=0.010) for v in (0, 1, 2)]
+    side = [replace(obs(p, v, tilt=20.0, azimuth=90.0 * v), head_height_m=0.004) for v in (3, 4)]
+    error_mm = {
+        factor: 1000
+        * np.linalg.norm(fuse([*above, *side], FusionConfig(too_tall_screw_factor=factor))[0].position_base_m - p)
+        for factor in (0.1, 1.0)
+    }
+    assert error_mm[0.1] < 2.5 < 3.5 < error_mm[1.0]
+    # a nut may stand that tall, and a steep view's raised part is not trusted for the rule
+    nuts = [replace(o, class_name="hex_nut") for o in [*above, *side]]
+    steep = [replace(obs(p, v, tilt=30.0 + 5.0 * v, offset=(0.0045, 0.0, 0.0)), head_height_m=0.010) for v in (0, 1, 2)]
+    for group in (nuts, [*steep, *side]):
+        assert np.allclose(
+            fuse(group)[0].position_base_m, fuse(group, FusionConfig(too_tall_screw_factor=1.0))[0].position_base_m
+        )
+    with pytest.raises(ValueError, match="too_tall_screw_factor"):
+        FusionConfig(too_tall_screw_factor=-0.1)
 
 
 @pytest.mark.parametrize("field, value", [("tall_head_excess_m", 0.0), ("tall_head_factor", 1.5)])
@@ -482,7 +507,9 @@ def test_head_height_speaks_against_a_class_the_box_cannot_have():
     tall = [replace(o, class_name="hex_screw", head_height_m=0.010) for o in nut_votes] + [
         replace(o, class_name="hex_nut", head_height_m=0.010) for o in screw_votes
     ]
-    assert fuse(tall, FusionConfig(head_class_factor=1.0))[0].class_name == "hex_screw"
+    # (the screw boxes' lower position weight, too_tall_screw_factor, lowers their votes as well)
+    assert fuse(tall, FusionConfig(head_class_factor=1.0, too_tall_screw_factor=1.0))[0].class_name == "hex_screw"
+    assert fuse(tall, FusionConfig(too_tall_screw_factor=1.0))[0].class_name == "hex_nut"
     assert fuse(tall)[0].class_name == "hex_nut"
     # heights that fit both classes, unknown heights and steep views leave the vote to the scores
     for height in (0.007, None):

@@ -52,6 +52,10 @@ class FusionConfig:
     screw_max_head_height_m: float = 0.009
     head_class_max_angle_deg: float = 20.0  # ...deg
     head_class_factor: float = 0.2  # ...the vote multiplier (1 = off), -
+    # ...and such a hex_screw box takes in a busbar or cable over the head too, its centre 6-9 mm off: its
+    # weight in the position is multiplied by this (1 = off; the scan's fusions keep 1; chosen on the
+    # recorded development maps 11000-11019), -
+    too_tall_screw_factor: float = 0.1
     max_view_angle_deg: float = 52.0  # detections seen more obliquely are not fused (box centre off), deg
     # ...except that a screw detected well only from views up to this angle (beside or under a busbar's
     # edge: the other views see nothing, or only part of the head) is mapped with them, when no mapped
@@ -142,6 +146,8 @@ class FusionConfig:
                 f"screw_max_head_height_m, got {self.head_class_factor}, {self.nut_min_head_height_m} and "
                 f"{self.screw_max_head_height_m}"
             )
+        if not 0.0 <= self.too_tall_screw_factor <= 1.0:
+            raise ValueError(f"FusionConfig.too_tall_screw_factor must be in [0, 1], got {self.too_tall_screw_factor}")
         if self.weak_max_sigma_m <= 0:
             raise ValueError(f"FusionConfig.weak_max_sigma_m must be positive (m), got {self.weak_max_sigma_m}")
         if not 0.0 < self.max_view_angle_deg <= self.steep_only_max_view_angle_deg <= 90.0:
@@ -265,8 +271,8 @@ def class_vote(obs: Observation, config: FusionConfig) -> float:
     vote = max(obs.score, 1e-6)
     if obs.head_height_m is None or obs.view_angle_deg > config.head_class_max_angle_deg:
         return vote
-    if (obs.class_name == "hex_nut" and obs.head_height_m < config.nut_min_head_height_m) or (
-        obs.class_name == "hex_screw" and obs.head_height_m > config.screw_max_head_height_m
+    if (obs.class_name == "hex_nut" and obs.head_height_m < config.nut_min_head_height_m) or _too_tall_for_a_screw(
+        obs, config
     ):
         return vote * config.head_class_factor
     return vote
@@ -496,13 +502,27 @@ def _weights(obs: list[Observation], cfg: FusionConfig) -> FloatArray:
 
 def _tall_head_factors(obs: list[Observation], cfg: FusionConfig) -> FloatArray:
     """``cfg.tall_head_factor`` for observations whose head height exceeds the median of those that have
-    one by more than ``cfg.tall_head_excess_m``, else 1 (needs two head heights)."""
+    one by more than ``cfg.tall_head_excess_m`` (needs two head heights), at most
+    ``cfg.too_tall_screw_factor`` for hex_screw boxes taller than a screw can be, else 1."""
     heights = np.array([np.nan if o.head_height_m is None else o.head_height_m for o in obs], dtype=float)
     known = np.isfinite(heights)
-    if known.sum() < 2:
-        return np.ones(len(obs))
-    tall = known & (heights - float(np.median(heights[known])) > cfg.tall_head_excess_m)
-    return np.where(tall, cfg.tall_head_factor, 1.0)
+    factors = np.ones(len(obs))
+    if known.sum() >= 2:
+        tall = known & (heights - float(np.median(heights[known])) > cfg.tall_head_excess_m)
+        factors = np.where(tall, cfg.tall_head_factor, 1.0)
+    too_tall = np.array([_too_tall_for_a_screw(o, cfg) for o in obs], dtype=bool)
+    return np.where(too_tall, np.minimum(factors, cfg.too_tall_screw_factor), factors)
+
+
+def _too_tall_for_a_screw(obs: Observation, cfg: FusionConfig) -> bool:
+    """A hex_screw box seen within ``cfg.head_class_max_angle_deg`` of its axis whose raised part stands
+    higher than ``cfg.screw_max_head_height_m``."""
+    return (
+        obs.class_name == "hex_screw"
+        and obs.head_height_m is not None
+        and obs.head_height_m > cfg.screw_max_head_height_m
+        and obs.view_angle_deg <= cfg.head_class_max_angle_deg
+    )
 
 
 def _consistent(obs: list[Observation], cfg: FusionConfig) -> list[Observation]:

@@ -914,7 +914,8 @@ class PackMapper:
         else:
             # while scanning, keep single unreliable and weak sightings: they are what alignments and revisits are
             # for; steep-only sightings are not (their aligned views see nothing: the part beside them is in the way).
-            # The head-height class vote is for the final map only: in the scan it moved alignments (pack 10000).
+            # The head-height class vote is for the final map only: in the scan it moved alignments (pack 10000);
+            # so is the lower position weight of boxes too tall for a screw.
             cfg = replace(
                 self.config.fusion,
                 steep_only_max_view_angle_deg=self.config.fusion.max_view_angle_deg,
@@ -923,6 +924,7 @@ class PackMapper:
                 weak_mean_score=0.0,
                 final_duplicate_radius_m=0.0,
                 head_class_factor=1.0,
+                too_tall_screw_factor=1.0,
                 use_verifier=False,
             )
             screws = fuse(self.observations, cfg)
