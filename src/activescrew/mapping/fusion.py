@@ -53,7 +53,7 @@ class FusionConfig:
     head_class_max_angle_deg: float = 20.0  # ...deg
     head_class_factor: float = 0.2  # ...the vote multiplier (1 = off), -
     # ...and such a hex_screw box takes in a busbar or cable over the head too, its centre 6-9 mm off: its
-    # weight in the position is multiplied by this (1 = off; the scan's fusions keep 1; chosen on the
+    # weight (position and vote) is multiplied by this (1 = off; the scan's fusions keep 1; chosen on the
     # recorded development maps 11000-11019), -
     too_tall_screw_factor: float = 0.1
     max_view_angle_deg: float = 52.0  # detections seen more obliquely are not fused (box centre off), deg
