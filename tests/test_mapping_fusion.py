@@ -1,5 +1,6 @@
 """Fusion of constructed detections: duplicates merged, neighbours kept apart, class vote, weights."""
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -452,11 +453,11 @@ def test_a_box_that_takes_in_something_above_the_head_weighs_little():
     # a close aligned view whose box takes in a cable: raised part 12 mm, centre 4.5 mm off
     aligned = replace(obs(p, 0, offset=(0.0045, 0.0, 0.0)), head_height_m=0.012)
     oblique = [replace(obs(p, v, tilt=40.0, azimuth=90.0 * v), head_height_m=0.004) for v in (1, 2, 3)]
-    # the median rule alone: 12 mm is too tall for a screw as well, and that rule is off here
-    median_rule = FusionConfig(too_tall_screw_factor=1.0)
+    # the median rule alone: 12 mm is too tall for a screw as well, and those rules are off here
+    median_rule = FusionConfig(too_tall_screw_factor=1.0, screw_entry_max_head_height_m=math.inf)
     screw = fuse([aligned, *oblique], median_rule)[0]
     assert np.linalg.norm(screw.position_base_m - p) < 0.002
-    off = FusionConfig(tall_head_factor=1.0, too_tall_screw_factor=1.0)
+    off = FusionConfig(tall_head_factor=1.0, too_tall_screw_factor=1.0, screw_entry_max_head_height_m=math.inf)
     unweighted = fuse([aligned, *oblique], off)[0]
     assert np.linalg.norm(unweighted.position_base_m - p) > 0.003
     # the same heights everywhere, or a single known height, change nothing
@@ -488,6 +489,48 @@ def test_a_screw_box_taller_than_a_screw_can_be_weighs_little_even_when_most_box
         FusionConfig(too_tall_screw_factor=-0.1)
 
 
+def test_a_nut_box_lower_than_a_nut_can_be_weighs_little():
+    p = np.array([0.5, 0.0, 0.1])
+    # a look-past box fitted a plane facing the camera: it reads 2.6 mm, seems aligned, and is 6 mm off
+    low = replace(obs(p, 0, cls="hex_nut", offset=(0.006, 0.0, 0.0)), head_height_m=0.0026)
+    others = [replace(obs(p, v, cls="hex_nut", tilt=15.0 + 10.0 * v, azimuth=90.0 * v), head_height_m=0.008)
+              for v in (1, 2)]
+    error_mm = {
+        factor: 1000
+        * np.linalg.norm(fuse([low, *others], FusionConfig(too_low_nut_factor=factor))[0].position_base_m - p)
+        for factor in (0.1, 1.0)
+    }
+    assert error_mm[0.1] < 2.0 < 4.0 < error_mm[1.0]
+    # a screw head may stand that low, and a steep view's raised part is not trusted for the rule
+    screws = [replace(o, class_name="hex_screw") for o in [low, *others]]
+    steep = replace(obs(p, 0, cls="hex_nut", tilt=35.0, offset=(0.006, 0.0, 0.0)), head_height_m=0.0026)
+    for group in (screws, [steep, *others]):
+        assert np.allclose(
+            fuse(group)[0].position_base_m, fuse(group, FusionConfig(too_low_nut_factor=1.0))[0].position_base_m
+        )
+    with pytest.raises(ValueError, match="too_low_nut_factor"):
+        FusionConfig(too_low_nut_factor=1.5)
+
+
+def test_a_screw_that_every_box_reads_taller_than_a_screw_can_be_is_dropped():
+    p = np.array([0.5, 0.0, 0.1])
+    # a busbar's edge seen as a screw head in two oblique views, its raised part 11-13 mm: no screw stands so tall
+    tall = [replace(obs(p, v, tilt=30.0 + 10.0 * v, azimuth=90.0 * v), head_height_m=0.011 + 0.002 * v) for v in (0, 1)]
+    assert fuse(tall) == []
+    assert len(fuse(tall, FusionConfig(screw_entry_max_head_height_m=math.inf))) == 1
+    assert len(fuse(tall, FusionConfig(screw_entry_max_head_height_m=0.014))) == 1
+    # one box that reads like a screw head keeps it; a box with no depth on its raised part tells nothing
+    third = replace(obs(p, 2, tilt=45.0, azimuth=180.0), head_height_m=0.006)
+    assert len(fuse([*tall, third])) == 1
+    assert fuse([*tall, replace(third, head_height_m=None)]) == []
+    assert len(fuse([replace(o, head_height_m=None) for o in tall])) == 1
+    # a nut on its stud stands that tall
+    nuts = fuse([replace(o, class_name="hex_nut") for o in tall])
+    assert [s.class_name for s in nuts] == ["hex_nut"]
+    with pytest.raises(ValueError, match="screw_entry_max_head_height_m"):
+        FusionConfig(screw_entry_max_head_height_m=0.008)
+
+
 @pytest.mark.parametrize("field, value", [("tall_head_excess_m", 0.0), ("tall_head_factor", 1.5)])
 def test_tall_head_options_are_checked(field, value):
     with pytest.raises(ValueError, match=field):
@@ -501,7 +544,11 @@ def test_head_height_speaks_against_a_class_the_box_cannot_have():
         replace(obs(p, v, cls="hex_nut", tilt=t, score=0.8), head_height_m=0.003) for v, t in ((0, 1.0), (1, 5.0))
     ]
     screw_votes = [replace(obs(p, v, tilt=t, score=0.5), head_height_m=0.003) for v, t in ((2, 2.0), (3, 8.0))]
-    assert fuse(nut_votes + screw_votes, FusionConfig(head_class_factor=1.0))[0].class_name == "hex_nut"
+    # (the nut boxes' lower position weight, too_low_nut_factor, lowers their votes as well)
+    assert fuse(nut_votes + screw_votes, FusionConfig(head_class_factor=1.0, too_low_nut_factor=1.0))[0].class_name == (
+        "hex_nut"
+    )
+    assert fuse(nut_votes + screw_votes, FusionConfig(head_class_factor=1.0))[0].class_name == "hex_screw"
     assert fuse(nut_votes + screw_votes)[0].class_name == "hex_screw"
     # a nut on its stud, 10 mm proud, called a screw: the same the other way round
     tall = [replace(o, class_name="hex_screw", head_height_m=0.010) for o in nut_votes] + [

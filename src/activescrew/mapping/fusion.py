@@ -56,6 +56,15 @@ class FusionConfig:
     # weight (position and vote) is multiplied by this (1 = off; the scan's fusions keep 1; chosen on the
     # recorded development maps 11000-11019), -
     too_tall_screw_factor: float = 0.1
+    # ...and a hex_nut box lower than nut_min_head_height_m fitted another plane (a look-past box of a busbar
+    # nut, 58 deg off its axis, fitted one facing the camera, read 2.6 mm and placed the nut 6.2 mm off): the
+    # same (1 = off; the scan's fusions keep 1; chosen on the recorded development maps 11000-11019), -
+    too_low_nut_factor: float = 0.1
+    # a final-map hex_screw whose every box with depth on its raised part reads higher than this is dropped:
+    # no screw head on its washer stands that tall (the lowest box of each matched hex_screw of the recorded
+    # development maps 11000-11019 read at most 8.9 mm, from any angle), but a busbar or cable edge and a nut
+    # taken for a screw do (4 wrong entries there, both detectors); the scan's fusions keep them; inf = off, m
+    screw_entry_max_head_height_m: float = 0.010
     max_view_angle_deg: float = 52.0  # detections seen more obliquely are not fused (box centre off), deg
     # ...except that a screw detected well only from views up to this angle (beside or under a busbar's
     # edge: the other views see nothing, or only part of the head) is mapped with them, when no mapped
@@ -146,8 +155,14 @@ class FusionConfig:
                 f"screw_max_head_height_m, got {self.head_class_factor}, {self.nut_min_head_height_m} and "
                 f"{self.screw_max_head_height_m}"
             )
-        if not 0.0 <= self.too_tall_screw_factor <= 1.0:
-            raise ValueError(f"FusionConfig.too_tall_screw_factor must be in [0, 1], got {self.too_tall_screw_factor}")
+        for name in ("too_tall_screw_factor", "too_low_nut_factor"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"FusionConfig.{name} must be in [0, 1], got {getattr(self, name)}")
+        if not self.screw_entry_max_head_height_m > self.screw_max_head_height_m:
+            raise ValueError(
+                "FusionConfig.screw_entry_max_head_height_m must be above screw_max_head_height_m (m; inf = off), "
+                f"got {self.screw_entry_max_head_height_m} and {self.screw_max_head_height_m}"
+            )
         if self.weak_max_sigma_m <= 0:
             raise ValueError(f"FusionConfig.weak_max_sigma_m must be positive (m), got {self.weak_max_sigma_m}")
         if not 0.0 < self.max_view_angle_deg <= self.steep_only_max_view_angle_deg <= 90.0:
@@ -271,9 +286,7 @@ def class_vote(obs: Observation, config: FusionConfig) -> float:
     vote = max(obs.score, 1e-6)
     if obs.head_height_m is None or obs.view_angle_deg > config.head_class_max_angle_deg:
         return vote
-    if (obs.class_name == "hex_nut" and obs.head_height_m < config.nut_min_head_height_m) or _too_tall_for_a_screw(
-        obs, config
-    ):
+    if _too_low_for_a_nut(obs, config) or _too_tall_for_a_screw(obs, config):
         return vote * config.head_class_factor
     return vote
 
@@ -503,7 +516,8 @@ def _weights(obs: list[Observation], cfg: FusionConfig) -> FloatArray:
 def _tall_head_factors(obs: list[Observation], cfg: FusionConfig) -> FloatArray:
     """``cfg.tall_head_factor`` for observations whose head height exceeds the median of those that have
     one by more than ``cfg.tall_head_excess_m`` (needs two head heights), at most
-    ``cfg.too_tall_screw_factor`` for hex_screw boxes taller than a screw can be, else 1."""
+    ``cfg.too_tall_screw_factor`` for hex_screw boxes taller than a screw can be and ``cfg.too_low_nut_factor``
+    for hex_nut boxes lower than a nut can be, else 1."""
     heights = np.array([np.nan if o.head_height_m is None else o.head_height_m for o in obs], dtype=float)
     known = np.isfinite(heights)
     factors = np.ones(len(obs))
@@ -511,7 +525,9 @@ def _tall_head_factors(obs: list[Observation], cfg: FusionConfig) -> FloatArray:
         tall = known & (heights - float(np.median(heights[known])) > cfg.tall_head_excess_m)
         factors = np.where(tall, cfg.tall_head_factor, 1.0)
     too_tall = np.array([_too_tall_for_a_screw(o, cfg) for o in obs], dtype=bool)
-    return np.where(too_tall, np.minimum(factors, cfg.too_tall_screw_factor), factors)
+    too_low = np.array([_too_low_for_a_nut(o, cfg) for o in obs], dtype=bool)
+    factors = np.where(too_tall, np.minimum(factors, cfg.too_tall_screw_factor), factors)
+    return np.where(too_low, np.minimum(factors, cfg.too_low_nut_factor), factors)
 
 
 def _too_tall_for_a_screw(obs: Observation, cfg: FusionConfig) -> bool:
@@ -521,6 +537,17 @@ def _too_tall_for_a_screw(obs: Observation, cfg: FusionConfig) -> bool:
         obs.class_name == "hex_screw"
         and obs.head_height_m is not None
         and obs.head_height_m > cfg.screw_max_head_height_m
+        and obs.view_angle_deg <= cfg.head_class_max_angle_deg
+    )
+
+
+def _too_low_for_a_nut(obs: Observation, cfg: FusionConfig) -> bool:
+    """A hex_nut box seen within ``cfg.head_class_max_angle_deg`` of its axis whose raised part stands
+    lower than ``cfg.nut_min_head_height_m``."""
+    return (
+        obs.class_name == "hex_nut"
+        and obs.head_height_m is not None
+        and obs.head_height_m < cfg.nut_min_head_height_m
         and obs.view_angle_deg <= cfg.head_class_max_angle_deg
     )
 
@@ -646,6 +673,8 @@ def _fuse_up_to(
             continue
         if _weak(support, sigma_m, cfg):
             continue
+        if cls == "hex_screw" and _every_box_taller_than(support, cfg.screw_entry_max_head_height_m):
+            continue
         out.append(
             FusedScrew(
                 position_base_m=position,
@@ -763,3 +792,10 @@ def _weak(support: list[Observation], sigma_m: float, cfg: FusionConfig) -> bool
     if any(o.source == "confirm" and o.score >= cfg.weak_mean_score for o in support):
         return False
     return float(np.mean([o.score for o in support])) < cfg.weak_mean_score and sigma_m > cfg.weak_max_sigma_m
+
+
+def _every_box_taller_than(support: list[Observation], max_head_height_m: float) -> bool:
+    """Every box with depth on its raised part reads higher than ``max_head_height_m`` (m); False when none has
+    depth there."""
+    heights = [o.head_height_m for o in support if o.head_height_m is not None]
+    return bool(heights) and min(heights) > max_head_height_m

@@ -915,7 +915,8 @@ class PackMapper:
             # while scanning, keep single unreliable and weak sightings: they are what alignments and revisits are
             # for; steep-only sightings are not (their aligned views see nothing: the part beside them is in the way).
             # The head-height class vote is for the final map only: in the scan it moved alignments (pack 10000);
-            # so is the lower position weight of boxes too tall for a screw.
+            # so are the lower position weight of boxes too tall for a screw or too low for a nut and the drop of screws
+            # seen only so tall.
             cfg = replace(
                 self.config.fusion,
                 steep_only_max_view_angle_deg=self.config.fusion.max_view_angle_deg,
@@ -925,6 +926,8 @@ class PackMapper:
                 final_duplicate_radius_m=0.0,
                 head_class_factor=1.0,
                 too_tall_screw_factor=1.0,
+                too_low_nut_factor=1.0,
+                screw_entry_max_head_height_m=math.inf,
                 use_verifier=False,
             )
             screws = fuse(self.observations, cfg)
