@@ -284,11 +284,7 @@ def class_vote(obs: Observation, config: FusionConfig) -> float:
     """What ``obs`` adds to the vote for its class per unit of weight: its score, less where its head
     height speaks against the class (``FusionConfig.nut_min_head_height_m`` and what follows it)."""
     vote = max(obs.score, 1e-6)
-    if obs.head_height_m is None or obs.view_angle_deg > config.head_class_max_angle_deg:
-        return vote
-    if _too_low_for_a_nut(obs, config) or _too_tall_for_a_screw(obs, config):
-        return vote * config.head_class_factor
-    return vote
+    return vote * config.head_class_factor if _height_misfits_class(obs, config) else vote
 
 
 def _class_tally(obs: Sequence[Observation], weights: Sequence[float], votes: Sequence[float]) -> dict[str, float]:
@@ -524,31 +520,24 @@ def _tall_head_factors(obs: list[Observation], cfg: FusionConfig) -> FloatArray:
     if known.sum() >= 2:
         tall = known & (heights - float(np.median(heights[known])) > cfg.tall_head_excess_m)
         factors = np.where(tall, cfg.tall_head_factor, 1.0)
-    too_tall = np.array([_too_tall_for_a_screw(o, cfg) for o in obs], dtype=bool)
-    too_low = np.array([_too_low_for_a_nut(o, cfg) for o in obs], dtype=bool)
-    factors = np.where(too_tall, np.minimum(factors, cfg.too_tall_screw_factor), factors)
-    return np.where(too_low, np.minimum(factors, cfg.too_low_nut_factor), factors)
+    misfit_caps = [
+        (cfg.too_tall_screw_factor if o.class_name == "hex_screw" else cfg.too_low_nut_factor)
+        if _height_misfits_class(o, cfg)
+        else 1.0
+        for o in obs
+    ]
+    return np.minimum(factors, misfit_caps)
 
 
-def _too_tall_for_a_screw(obs: Observation, cfg: FusionConfig) -> bool:
-    """A hex_screw box seen within ``cfg.head_class_max_angle_deg`` of its axis whose raised part stands
-    higher than ``cfg.screw_max_head_height_m``."""
-    return (
-        obs.class_name == "hex_screw"
-        and obs.head_height_m is not None
-        and obs.head_height_m > cfg.screw_max_head_height_m
-        and obs.view_angle_deg <= cfg.head_class_max_angle_deg
-    )
-
-
-def _too_low_for_a_nut(obs: Observation, cfg: FusionConfig) -> bool:
-    """A hex_nut box seen within ``cfg.head_class_max_angle_deg`` of its axis whose raised part stands
-    lower than ``cfg.nut_min_head_height_m``."""
-    return (
-        obs.class_name == "hex_nut"
-        and obs.head_height_m is not None
-        and obs.head_height_m < cfg.nut_min_head_height_m
-        and obs.view_angle_deg <= cfg.head_class_max_angle_deg
+def _height_misfits_class(obs: Observation, cfg: FusionConfig) -> bool:
+    """A box seen within ``cfg.head_class_max_angle_deg`` of its axis whose raised part its class cannot
+    have: a hex_screw higher than ``cfg.screw_max_head_height_m``, a hex_nut lower than
+    ``cfg.nut_min_head_height_m``."""
+    h = obs.head_height_m
+    if h is None or obs.view_angle_deg > cfg.head_class_max_angle_deg:
+        return False
+    return (obs.class_name == "hex_screw" and h > cfg.screw_max_head_height_m) or (
+        obs.class_name == "hex_nut" and h < cfg.nut_min_head_height_m
     )
 
 
