@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import socket
 import sys
 import time
@@ -34,12 +35,21 @@ def _isolate(out_dir: Path) -> bool:
         print(f"refusing to start ROS 2 outside a loopback-only namespace: interfaces {others}", file=sys.stderr)
         return False
     out_dir.mkdir(parents=True, exist_ok=True)
-    # isolate DDS further: own domain, UDP on loopback only (no shared-memory segments in /dev/shm)
+    # isolate DDS further: own domain, UDP only (no shared-memory segments in /dev/shm, which every
+    # namespace shares); the subnet range, since LOCALHOST makes rmw_fastrtps add shared memory to UDP
+    # whatever FASTDDS_BUILTIN_TRANSPORTS says, and here the only subnet is loopback
     os.environ["ROS_DOMAIN_ID"] = str(random.Random().randint(1, 100))
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
     os.environ["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
     os.environ["ROS_LOG_DIR"] = str(out_dir / "ros_log")
     return True
+
+
+def _domain_shm_segments() -> list[str]:
+    """Fast DDS shared-memory port segments in /dev/shm whose port lies in this domain's range."""
+    first = 7400 + 250 * int(os.environ["ROS_DOMAIN_ID"])  # the RTPS port base and domain gain
+    ports = (re.fullmatch(r"fastdds_port(\d+)", name) for name in os.listdir("/dev/shm"))
+    return sorted(m.group(0) for m in ports if m and first <= int(m.group(1)) < first + 250)
 
 
 def main(out_dir: Path) -> int:
@@ -215,6 +225,7 @@ def main(out_dir: Path) -> int:
         "scenarios": results,
         "rosout": [r for r in rosout if r["name"] == node.get_name()],
         "reported": list(node.reported),
+        "shm_segments": _domain_shm_segments(),  # taken while both nodes still run
         "elapsed_s": elapsed,
         "environment": {k: os.environ.get(k) for k in ("RMW_IMPLEMENTATION", "ROS_DOMAIN_ID",
                                                        "FASTDDS_BUILTIN_TRANSPORTS", "LD_LIBRARY_PATH")},
@@ -244,6 +255,7 @@ def main_cli(out_dir: Path, weights: str) -> int:
         [sys.executable, "-m", "activescrew.cli", "ros", "--weights", weights, "--params", str(params),
          "--conf-threshold", "0.99"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, "PYTHONFAULTHANDLER": "1"},  # SIGABRT below prints every thread's stack
     )
     doc: dict[str, Any] = {}
     try:
@@ -307,13 +319,19 @@ def main_cli(out_dir: Path, weights: str) -> int:
         rclpy.shutdown()
     finally:
         proc.send_signal(signal.SIGINT)
+        sent = time.monotonic()
         try:
             out, _ = proc.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, _ = proc.communicate()
+            doc["cli_exit_s"] = time.monotonic() - sent
+        except subprocess.TimeoutExpired:  # hung on Ctrl-C: record where before killing it
+            proc.send_signal(signal.SIGABRT)
+            try:
+                out, _ = proc.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, _ = proc.communicate()
         doc["cli_returncode"] = proc.returncode
-        doc["cli_output"] = out[-4000:]
+        doc["cli_output"] = out[-12000:]
         (out_dir / "result.json").write_text(json.dumps(doc, indent=1))
     return 0
 

@@ -205,6 +205,11 @@ def test_node_output_equals_direct_localisation_of_the_same_frame(ros_run):
         np.testing.assert_allclose(screw["axis_camera"], fit.plane.normal, atol=2e-6)
 
 
+def test_dds_makes_no_shared_memory_segments_for_its_domain(ros_run):
+    """/dev/shm is shared across network namespaces: the run's DDS talks UDP on loopback only."""
+    assert ros_run["shm_segments"] == []
+
+
 def test_runner_refuses_to_start_outside_a_namespace():
     import socket
 
@@ -337,6 +342,59 @@ def test_frame_ids_and_parameters_are_checked(tmp_path):
         "subscribe to depth aligned to colour")], p
     assert p["info_frame"]["value"][0] is False and "camera_info is for 'camera_depth_optical_frame'" in \
         p["info_frame"]["value"][1], p
+
+
+# Run inside the loopback-only namespace by test_ctrl_c_stops_the_node_even_without_a_wake_up
+# (argv[1] = OUT_DIR): rclpy's signal handlers are taken away right after rclpy.init, so Ctrl-C reaches
+# only Python's own handler and nothing wakes the executor, as when rclpy's wake-up is lost.
+_NO_WAKE_UP_SCRIPT = r'''
+import json, os, signal, sys, threading, time
+from pathlib import Path
+sys.path.insert(0, ".")
+from tests.ros_netns_runner import _isolate
+
+out = Path(sys.argv[1])
+if not _isolate(out):
+    sys.exit(3)
+import numpy as np
+import rclpy
+from activescrew.ros.node import spin
+
+class NoBoxes:
+    boxes_xyxy = np.zeros((0, 4)); scores = np.zeros(0); labels = np.zeros(0, int); class_names = []
+    def detect(self, rgb):
+        return self
+
+init = rclpy.init
+def init_without_wake_up(*args, **kwargs):
+    init(*args, **kwargs)
+    rclpy.uninstall_signal_handlers()
+rclpy.init = init_without_wake_up
+sent = []
+def interrupt():
+    while not rclpy.ok():
+        time.sleep(0.05)
+    time.sleep(2.0)  # the node is spinning by then
+    sent.append(time.monotonic())
+    os.kill(os.getpid(), signal.SIGINT)
+def watchdog():
+    time.sleep(30.0)
+    (out / "result.json").write_text(json.dumps({"hung": True}))
+    os._exit(4)
+threading.Thread(target=interrupt, daemon=True).start()
+threading.Thread(target=watchdog, daemon=True).start()
+rc = spin(NoBoxes())
+(out / "result.json").write_text(json.dumps({"hung": False, "rc": rc, "exit_s": time.monotonic() - sent[0]}))
+'''
+
+
+def test_ctrl_c_stops_the_node_even_without_a_wake_up(tmp_path):
+    from activescrew.ros.node import SPIN_WAKE_S
+
+    proc = _in_namespace(["-c", _NO_WAKE_UP_SCRIPT, str(tmp_path)], timeout_s=120)
+    doc = json.loads((tmp_path / "result.json").read_text())
+    assert proc.returncode == 0 and not doc["hung"], (doc, proc.stdout[-3000:], proc.stderr[-3000:])
+    assert doc["rc"] == 0 and doc["exit_s"] < SPIN_WAKE_S + 2.0, doc
 
 
 PARAMETER_DEFAULTS = {"slop_s": 0.025, "depth_scale_m": 0.001, "min_background_points": 60,

@@ -320,12 +320,15 @@ def make_node(
     return ScrewNode()
 
 
+SPIN_WAKE_S = 0.5  # s: the longest the node waits before it notices Ctrl-C (see spin)
+
+
 def spin(detector: ScrewDetector, ros_args: list[str] | None = None, box_refiner: BoxRefiner | None = None) -> int:
     """Initialise rclpy with ``ros_args`` (e.g. a params file), run the node until Ctrl-C."""
     ros_environment_defaults()
     import rclpy
     from rclpy.exceptions import ParameterException
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     rclpy.init(args=["activescrew", *(ros_args or [])])
     try:
@@ -334,11 +337,18 @@ def spin(detector: ScrewDetector, ros_args: list[str] | None = None, box_refiner
         print(f"error: {exc}", file=sys.stderr)
         rclpy.shutdown()
         return 2
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
     try:
-        rclpy.spin(node)
+        while rclpy.ok():
+            # A bounded wait: the wake-up rclpy's SIGINT handler sends the executor does not always
+            # arrive (7 of 114 Ctrl-Cs of tests/test_ros_node.py's CLI test in a loop: the node waited
+            # forever), so every SPIN_WAKE_S the loop looks again at the interrupt and rclpy.ok().
+            executor.spin_once(timeout_sec=SPIN_WAKE_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        executor.shutdown(timeout_sec=0)
         node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
