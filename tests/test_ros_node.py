@@ -365,6 +365,8 @@ class NoBoxes:
     def detect(self, rgb):
         return self
 
+# Python's own handler as in a terminal, also where this runs with SIGINT ignored (a background job)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 init = rclpy.init
 def init_without_wake_up(*args, **kwargs):
     init(*args, **kwargs)
