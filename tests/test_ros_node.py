@@ -344,16 +344,17 @@ def test_frame_ids_and_parameters_are_checked(tmp_path):
         p["info_frame"]["value"][1], p
 
 
-# Run inside the loopback-only namespace by test_ctrl_c_stops_the_node_even_without_a_wake_up
-# (argv[1] = OUT_DIR): rclpy's signal handlers are taken away right after rclpy.init, so Ctrl-C reaches
-# only Python's own handler and nothing wakes the executor, as when rclpy's wake-up is lost.
-_NO_WAKE_UP_SCRIPT = r'''
+# Run inside the loopback-only namespace by the two tests below (argv[1] = OUT_DIR, argv[2] = how to
+# stop the node). "sigint-no-wake-up": rclpy's signal handlers are taken away right after rclpy.init, so
+# Ctrl-C reaches only Python's own handler and nothing wakes the executor, as when rclpy's wake-up is
+# lost. "sigterm": rclpy's handlers as they are, and SIGTERM (what `kill` and service managers send).
+_STOP_SCRIPT = r'''
 import json, os, signal, sys, threading, time
 from pathlib import Path
 sys.path.insert(0, ".")
 from tests.ros_netns_runner import _isolate
 
-out = Path(sys.argv[1])
+out, how = Path(sys.argv[1]), sys.argv[2]
 if not _isolate(out):
     sys.exit(3)
 import numpy as np
@@ -365,20 +366,22 @@ class NoBoxes:
     def detect(self, rgb):
         return self
 
-# Python's own handler as in a terminal, also where this runs with SIGINT ignored (a background job)
-signal.signal(signal.SIGINT, signal.default_int_handler)
-init = rclpy.init
-def init_without_wake_up(*args, **kwargs):
-    init(*args, **kwargs)
-    rclpy.uninstall_signal_handlers()
-rclpy.init = init_without_wake_up
+if how == "sigint-no-wake-up":
+    # Python's own handler as in a terminal, also where this runs with SIGINT ignored (a background job)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    init = rclpy.init
+    def init_without_wake_up(*args, **kwargs):
+        init(*args, **kwargs)
+        rclpy.uninstall_signal_handlers()
+    rclpy.init = init_without_wake_up
+stop = signal.SIGINT if how == "sigint-no-wake-up" else signal.SIGTERM
 sent = []
 def interrupt():
     while not rclpy.ok():
         time.sleep(0.05)
     time.sleep(2.0)  # the node is spinning by then
     sent.append(time.monotonic())
-    os.kill(os.getpid(), signal.SIGINT)
+    os.kill(os.getpid(), stop)
 def watchdog():
     time.sleep(30.0)
     (out / "result.json").write_text(json.dumps({"hung": True}))
@@ -390,13 +393,22 @@ rc = spin(NoBoxes())
 '''
 
 
-def test_ctrl_c_stops_the_node_even_without_a_wake_up(tmp_path):
+def _stop_node(out: Path, how: str) -> None:
+    """The node exits cleanly (status 0) within SPIN_WAKE_S + 2 s of the signal ``how`` names."""
     from activescrew.ros.node import SPIN_WAKE_S
 
-    proc = _in_namespace(["-c", _NO_WAKE_UP_SCRIPT, str(tmp_path)], timeout_s=120)
-    doc = json.loads((tmp_path / "result.json").read_text())
+    proc = _in_namespace(["-c", _STOP_SCRIPT, str(out), how], timeout_s=120)
+    doc = json.loads((out / "result.json").read_text())
     assert proc.returncode == 0 and not doc["hung"], (doc, proc.stdout[-3000:], proc.stderr[-3000:])
     assert doc["rc"] == 0 and doc["exit_s"] < SPIN_WAKE_S + 2.0, doc
+
+
+def test_ctrl_c_stops_the_node_even_without_a_wake_up(tmp_path):
+    _stop_node(tmp_path, "sigint-no-wake-up")
+
+
+def test_sigterm_stops_the_node_cleanly(tmp_path):
+    _stop_node(tmp_path, "sigterm")
 
 
 PARAMETER_DEFAULTS = {"slop_s": 0.025, "depth_scale_m": 0.001, "min_background_points": 60,
