@@ -45,6 +45,18 @@ def _isolate(out_dir: Path) -> bool:
     return True
 
 
+class NoBoxes:
+    """A detector that finds nothing: for tests of the node's plumbing."""
+
+    boxes_xyxy = np.zeros((0, 4))
+    scores = np.zeros(0)
+    labels = np.zeros(0, int)
+    class_names: list[str] = []
+
+    def detect(self, rgb: Any) -> NoBoxes:
+        return self
+
+
 def _domain_shm_segments() -> list[str]:
     """Fast DDS shared-memory port segments in /dev/shm whose port lies in this domain's range."""
     first = 7400 + 250 * int(os.environ["ROS_DOMAIN_ID"])  # the RTPS port base and domain gain

@@ -246,25 +246,26 @@ def test_cli_starts_the_node_with_a_params_file_and_a_real_detector(tmp_path):
 # Run inside the loopback-only namespace by test_frame_ids_and_parameters_are_checked (argv[1] = OUT_DIR):
 # the node in this process, frames handed to it directly (no publisher), parameters set as
 # `ros2 param set` and `--ros-args -p` would.
-_CHECKS_SCRIPT = r'''
-import contextlib, io, json, sys, time
+# The start of each script run in a namespace below: refuse outside one, OUT_DIR in `out`, and a
+# detector that finds nothing.
+_SCRIPT_START = r'''
+import sys
 from pathlib import Path
 sys.path.insert(0, ".")
-from tests.ros_netns_runner import _isolate
+from tests.ros_netns_runner import NoBoxes, _isolate
 
 out = Path(sys.argv[1])
 if not _isolate(out):
     sys.exit(3)
+'''
+
+_CHECKS_SCRIPT = _SCRIPT_START + r'''
+import contextlib, io, json
 import numpy as np
 from activescrew.geometry.camera import Intrinsics
 from activescrew.ros.convert import depth_to_image, intrinsics_to_camera_info, rgb_to_image
 from activescrew.ros.node import make_node, ros_environment_defaults, spin
 from activescrew.ros.pairing import FramePair
-
-class NoBoxes:
-    boxes_xyxy = np.zeros((0, 4)); scores = np.zeros(0); labels = np.zeros(0, int); class_names = []
-    def detect(self, rgb):
-        return self
 
 def attempt(fn):
     try:
@@ -348,24 +349,12 @@ def test_frame_ids_and_parameters_are_checked(tmp_path):
 # stop the node). "sigint-no-wake-up": rclpy's signal handlers are taken away right after rclpy.init, so
 # Ctrl-C reaches only Python's own handler and nothing wakes the executor, as when rclpy's wake-up is
 # lost. "sigterm": rclpy's handlers as they are, and SIGTERM (what `kill` and service managers send).
-_STOP_SCRIPT = r'''
-import json, os, signal, sys, threading, time
-from pathlib import Path
-sys.path.insert(0, ".")
-from tests.ros_netns_runner import _isolate
-
-out, how = Path(sys.argv[1]), sys.argv[2]
-if not _isolate(out):
-    sys.exit(3)
-import numpy as np
+_STOP_SCRIPT = _SCRIPT_START + r'''
+import json, os, signal, threading, time
 import rclpy
 from activescrew.ros.node import spin
 
-class NoBoxes:
-    boxes_xyxy = np.zeros((0, 4)); scores = np.zeros(0); labels = np.zeros(0, int); class_names = []
-    def detect(self, rgb):
-        return self
-
+how = sys.argv[2]
 if how == "sigint-no-wake-up":
     # Python's own handler as in a terminal, also where this runs with SIGINT ignored (a background job)
     signal.signal(signal.SIGINT, signal.default_int_handler)
