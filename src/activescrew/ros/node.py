@@ -324,7 +324,9 @@ SPIN_WAKE_S = 0.5  # s: the longest the node waits before it notices Ctrl-C (see
 
 
 def spin(detector: ScrewDetector, ros_args: list[str] | None = None, box_refiner: BoxRefiner | None = None) -> int:
-    """Initialise rclpy with ``ros_args`` (e.g. a params file), run the node until Ctrl-C."""
+    """Initialise rclpy with ``ros_args`` (e.g. a params file), run the node until Ctrl-C or SIGTERM.
+
+    Returns the exit status: 0, or 2 for a parameter the node cannot use."""
     ros_environment_defaults()
     import rclpy
     from rclpy.exceptions import ParameterException
