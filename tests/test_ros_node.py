@@ -243,9 +243,6 @@ def test_cli_starts_the_node_with_a_params_file_and_a_real_detector(tmp_path):
     assert doc["cli_returncode"] == 0, doc["cli_output"]
 
 
-# Run inside the loopback-only namespace by test_frame_ids_and_parameters_are_checked (argv[1] = OUT_DIR):
-# the node in this process, frames handed to it directly (no publisher), parameters set as
-# `ros2 param set` and `--ros-args -p` would.
 # The start of each script run in a namespace below: refuse outside one, OUT_DIR in `out`, and a
 # detector that finds nothing.
 _SCRIPT_START = r'''
@@ -259,6 +256,9 @@ if not _isolate(out):
     sys.exit(3)
 '''
 
+# Run inside the loopback-only namespace by test_frame_ids_and_parameters_are_checked (argv[1] = OUT_DIR):
+# the node in this process, frames handed to it directly (no publisher), parameters set as
+# `ros2 param set` and `--ros-args -p` would.
 _CHECKS_SCRIPT = _SCRIPT_START + r'''
 import contextlib, io, json
 import numpy as np
