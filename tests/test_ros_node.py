@@ -387,7 +387,9 @@ def _stop_node(out: Path, how: str) -> None:
     from activescrew.ros.node import SPIN_WAKE_S
 
     proc = _in_namespace(["-c", _STOP_SCRIPT, str(out), how], timeout_s=120)
-    doc = json.loads((out / "result.json").read_text())
+    result = out / "result.json"
+    assert result.exists(), f"no result ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    doc = json.loads(result.read_text())
     assert proc.returncode == 0 and not doc["hung"], (doc, proc.stdout[-3000:], proc.stderr[-3000:])
     assert doc["rc"] == 0 and doc["exit_s"] < SPIN_WAKE_S + 2.0, doc
 
