@@ -345,7 +345,8 @@ def spin(detector: ScrewDetector, ros_args: list[str] | None = None, box_refiner
         while rclpy.ok():
             # A bounded wait: the wake-up rclpy's SIGINT handler sends the executor does not always
             # arrive (7 of 114 Ctrl-Cs of tests/test_ros_node.py's CLI test in a loop: the node waited
-            # forever), so every SPIN_WAKE_S the loop looks again at the interrupt and rclpy.ok().
+            # forever; rmw_fastrtps 9.3.3 can lose a guard condition's trigger, docs/ros.md), so every
+            # SPIN_WAKE_S the loop looks again at the interrupt and rclpy.ok().
             executor.spin_once(timeout_sec=SPIN_WAKE_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
