@@ -394,6 +394,50 @@ def _stop_node(out: Path, how: str) -> None:
     assert doc["rc"] == 0 and doc["exit_s"] < SPIN_WAKE_S + 2.0, doc
 
 
+# Run inside the loopback-only namespace by the test below (argv[1] = OUT_DIR, argv[2] = "shut-down" or
+# "context-fine"). rclpy's signal thread wakes the executors first and shuts the contexts down after, so
+# an executor woken in between can be building its next wait set when the context goes, and rclpy then
+# raises RCLError (measured: docs/ros.md). The third spin_once raises that error here, with the context
+# shut down first ("shut-down") or left as it is ("context-fine").
+_CONTEXT_GONE_SCRIPT = _SCRIPT_START + r'''
+import json
+import rclpy
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.executors import SingleThreadedExecutor
+from activescrew.ros.node import spin
+
+shut_down = sys.argv[2] == "shut-down"
+calls = []
+real_spin_once = SingleThreadedExecutor.spin_once
+def spin_once(self, timeout_sec=None):
+    calls.append(timeout_sec)
+    if len(calls) < 3:
+        return real_spin_once(self, timeout_sec=timeout_sec)
+    if shut_down:
+        rclpy.shutdown()
+    raise RCLError("failed to initialize wait set: the given context is not valid")
+SingleThreadedExecutor.spin_once = spin_once
+try:
+    doc = {"rc": spin(NoBoxes()), "calls": len(calls)}
+except RuntimeError as exc:
+    doc = {"raised": f"{type(exc).__name__}: {exc}", "calls": len(calls)}
+(out / "result.json").write_text(json.dumps(doc))
+'''
+
+
+@pytest.mark.parametrize("how", ["shut-down", "context-fine"])
+def test_a_context_gone_mid_spin_ends_the_node_cleanly_and_nothing_else_is_swallowed(tmp_path, how):
+    proc = _in_namespace(["-c", _CONTEXT_GONE_SCRIPT, str(tmp_path), how], timeout_s=120)
+    result = tmp_path / "result.json"
+    assert result.exists(), f"no result ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    doc = json.loads(result.read_text())
+    if how == "shut-down":  # Ctrl-C's shutdown racing the executor: exit status 0, no traceback
+        assert doc == {"rc": 0, "calls": 3}, doc
+    else:  # the same error with the context alive is a real failure and reaches the caller
+        assert doc == {"raised": "RCLError: failed to initialize wait set: the given context is not valid",
+                       "calls": 3}, doc
+
+
 def test_ctrl_c_stops_the_node_even_without_a_wake_up(tmp_path):
     _stop_node(tmp_path, "sigint-no-wake-up")
 

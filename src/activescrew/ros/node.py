@@ -344,10 +344,17 @@ def spin(detector: ScrewDetector, ros_args: list[str] | None = None, box_refiner
     try:
         while rclpy.ok():
             # A bounded wait: the wake-up rclpy's SIGINT handler sends the executor does not always
-            # arrive (7 of 114 Ctrl-Cs of tests/test_ros_node.py's CLI test in a loop: the node waited
-            # forever; rmw_fastrtps 9.3.3 can lose a guard condition's trigger, docs/ros.md), so every
-            # SPIN_WAKE_S the loop looks again at the interrupt and rclpy.ok().
-            executor.spin_once(timeout_sec=SPIN_WAKE_S)
+            # arrive in time (7 of 114 Ctrl-Cs of tests/test_ros_node.py's CLI test in a loop: the node
+            # waited forever; docs/ros.md), so every SPIN_WAKE_S the loop looks again at the interrupt
+            # and rclpy.ok().
+            try:
+                executor.spin_once(timeout_sec=SPIN_WAKE_S)
+            except RuntimeError:
+                # rclpy wakes the executor before it shuts the context down, so the executor can be
+                # building its next wait set when the context goes: rclpy raises RCLError (a
+                # RuntimeError) then. Only that case ends the loop quietly.
+                if rclpy.ok():
+                    raise
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
