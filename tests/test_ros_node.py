@@ -382,14 +382,19 @@ rc = spin(NoBoxes())
 '''
 
 
+def _script_result(proc: subprocess.CompletedProcess[str], out: Path) -> dict[str, Any]:
+    """The result.json a namespace script wrote, or a failure with its output when it wrote none."""
+    result = out / "result.json"
+    assert result.exists(), f"no result ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return dict(json.loads(result.read_text()))
+
+
 def _stop_node(out: Path, how: str) -> None:
     """The node exits cleanly (status 0) within SPIN_WAKE_S + 2 s of the signal ``how`` names."""
     from activescrew.ros.node import SPIN_WAKE_S
 
     proc = _in_namespace(["-c", _STOP_SCRIPT, str(out), how], timeout_s=120)
-    result = out / "result.json"
-    assert result.exists(), f"no result ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-    doc = json.loads(result.read_text())
+    doc = _script_result(proc, out)
     assert proc.returncode == 0 and not doc["hung"], (doc, proc.stdout[-3000:], proc.stderr[-3000:])
     assert doc["rc"] == 0 and doc["exit_s"] < SPIN_WAKE_S + 2.0, doc
 
@@ -427,10 +432,7 @@ except RuntimeError as exc:
 
 @pytest.mark.parametrize("how", ["shut-down", "context-fine"])
 def test_a_context_gone_mid_spin_ends_the_node_cleanly_and_nothing_else_is_swallowed(tmp_path, how):
-    proc = _in_namespace(["-c", _CONTEXT_GONE_SCRIPT, str(tmp_path), how], timeout_s=120)
-    result = tmp_path / "result.json"
-    assert result.exists(), f"no result ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-    doc = json.loads(result.read_text())
+    doc = _script_result(_in_namespace(["-c", _CONTEXT_GONE_SCRIPT, str(tmp_path), how], timeout_s=120), tmp_path)
     if how == "shut-down":  # Ctrl-C's shutdown racing the executor: exit status 0, no traceback
         assert doc == {"rc": 0, "calls": 3}, doc
     else:  # the same error with the context alive is a real failure and reaches the caller
