@@ -32,7 +32,7 @@ def run_pack(
     box_from_view: bool = False, verifier: Any = None,
 ) -> dict[str, Any]:
     """Map simulated pack ``seed`` with ``config`` (a MapConfig) and score it against the truth."""
-    from activescrew.mapping.simulation import map_simulated_pack, score_map, screws_in_sight
+    from activescrew.mapping.simulation import covered_screws, map_simulated_pack, score_map, screws_in_sight
     from activescrew.sim import SimCell
 
     t0 = time.perf_counter()
@@ -61,7 +61,7 @@ def run_pack(
             box_refiner=refiner, patches=patches,
         )
         wall_s = time.perf_counter() - t0
-        truth = score_map(cell, result.screws, in_sight=screws_in_sight(cell))
+        truth = score_map(cell, result.screws, in_sight=screws_in_sight(cell), covered=covered_screws(cell))
     cycle = result.cycle()
     return {
         "seed": seed,
@@ -71,6 +71,10 @@ def run_pack(
         "in_sight_screws": truth["in_sight_screws"],
         "recall_in_sight": truth["recall_in_sight"],
         "out_of_sight_surfaces": truth["missed_out_of_sight"],
+        "covered_screws": truth["covered_screws"],
+        "open_screws": truth["truth_screws"] - truth["covered_screws"],
+        "recall_covered": truth["recall_covered"],
+        "recall_open": truth["recall_open"],
         "map_screws": truth["map_screws"],
         "missed_surfaces": truth["missed_surfaces"],
         "cycle": cycle,
@@ -200,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     summary: dict[str, float | None] = {
         "recall": pooled_share(rows, "recall", "truth_screws"),
         "recall_in_sight": pooled_share(rows, "recall_in_sight", "in_sight_screws"),
+        "recall_covered": pooled_share(rows, "recall_covered", "covered_screws"),
+        "recall_open": pooled_share(rows, "recall_open", "open_screws"),
         "precision": pooled_share(rows, "precision", "map_screws"),
         "median_position_error_mm": median_of(rows, "median_position_error_mm"),
         "median_axis_error_deg": median_of(rows, "median_axis_error_deg"),
@@ -212,6 +218,12 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"| recall over the {n_sight} of {n_truth} screws a reachable view sees >= 30 % of "
                 f"(not the target's definition) | {fixed(summary['recall_in_sight'], 3)} | ({target}) | - |"
+            )
+            n_covered = sum(r["covered_screws"] for r in rows)
+            print(
+                f"| recall over the {n_truth - n_covered} open screws and the {n_covered} with a part within "
+                f"25 mm over the head (busbar, cable, bracket) | {fixed(summary['recall_open'], 3)} / "
+                f"{fixed(summary['recall_covered'], 3)} | - | - |"
             )
         if value is None:
             met = "n/a"

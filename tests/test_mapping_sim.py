@@ -188,12 +188,16 @@ def test_the_mapping_benchmark_takes_the_maps_strategy_options(monkeypatch):
 
 
 def test_screws_under_a_busbar_are_out_of_sight_and_scored_apart():
-    from activescrew.mapping.simulation import score_map, screws_in_sight
+    from activescrew.mapping.simulation import covered_screws, score_map, screws_in_sight
     from activescrew.sim import SimCell
 
     # pack 11000: screws 39 and 51 sit under busbars, screw 32 on the open side wall
     with SimCell(11000) as cell:
         assert screws_in_sight(cell, screw_ids=[39, 51, 32]) == {32}
+        assert [p.rstrip("0123456789") for p in cell.parts_over_screw(39)] == ["busbar"]
+        assert [p.rstrip("0123456789") for p in cell.parts_over_screw(51)] == ["busbar"]
+        assert cell.parts_over_screw(32) == []
+        covered = covered_screws(cell)
         truth = cell.screws
         found = [
             FusedScrew(t.position_base_m, t.axis_base, t.class_name, 1.0, 1, 0.001, 0.0, True)
@@ -201,10 +205,16 @@ def test_screws_under_a_busbar_are_out_of_sight_and_scored_apart():
             if j not in (39, 51, 32)
         ]
         in_sight = set(range(len(truth))) - {39, 51}
-        score = score_map(cell, found, in_sight=in_sight)
+        score = score_map(cell, found, in_sight=in_sight, covered=covered)
     assert score["recall"] == round((len(truth) - 3) / len(truth), 4)
     assert score["recall_in_sight"] == round((len(truth) - 3) / (len(truth) - 2), 4)
     assert score["in_sight_screws"] == len(truth) - 2 and score["precision"] == 1.0
+    # the two under busbars are covered, the one on the side wall open; a few of 64, not most
+    assert {39, 51} <= covered and 32 not in covered and 2 <= len(covered) <= 10
+    n_open = len(truth) - len(covered)
+    assert score["covered_screws"] == len(covered)
+    assert score["recall_covered"] == round((len(covered) - 2) / len(covered), 4)
+    assert score["recall_open"] == round((n_open - 1) / n_open, 4)
 
 
 def test_the_plans_side_views_are_reached_from_the_start_pose():

@@ -108,16 +108,28 @@ def screws_in_sight(
     return seen
 
 
+def covered_screws(cell: Any, reach_m: float = 0.025) -> set[int]:
+    """Truth screws with a part (busbar, cable, bracket, cover) within ``reach_m`` (m) straight over the head.
+
+    ``SimCell.parts_over_screw``: rays cast up the axis. Nearly every screw the map misses is one of these
+    (docs/mapping.md); ``score_map(covered=...)`` reports recall over them and over the open ones apart.
+    """
+    return {j for j in range(len(cell.screws)) if cell.parts_over_screw(j, reach_m)}
+
+
 def score_map(
     cell: Any,
     screws: list[FusedScrew],
     radius_m: float = MATCH_RADIUS_M,
     in_sight: set[int] | None = None,
+    covered: set[int] | None = None,
 ) -> dict[str, Any]:
     """Recall, precision, median position error (mm) and axis error (deg) against all truth screws.
 
     Matching is one-to-one, closest pairs first, same class within ``radius_m``. With ``in_sight``
-    (truth indices, ``screws_in_sight``) the recall over those screws is added as ``recall_in_sight``.
+    (truth indices, ``screws_in_sight``) the recall over those screws is added as ``recall_in_sight``;
+    with ``covered`` (truth indices, ``covered_screws``) the recall over them and over the rest as
+    ``recall_covered`` and ``recall_open``.
     """
     truth = cell.screws
     pairs = []
@@ -145,6 +157,13 @@ def score_map(
             "in_sight_screws": len(in_sight),
             "recall_in_sight": round(len(used_t & in_sight) / len(in_sight), 4) if in_sight else None,
             "missed_out_of_sight": sorted(t.surface_name for j, t in enumerate(truth) if j not in in_sight),
+        }
+    if covered is not None:
+        open_screws = set(range(len(truth))) - covered
+        extra |= {
+            "covered_screws": len(covered),
+            "recall_covered": round(len(used_t & covered) / len(covered), 4) if covered else None,
+            "recall_open": round(len(used_t & open_screws) / len(open_screws), 4) if open_screws else None,
         }
     return {
         "recall": round(len(used_t) / len(truth), 4) if truth else None,

@@ -570,6 +570,41 @@ class SimCell:
         """All screws of the pack, independent of the view (box None, visible_fraction 0)."""
         return [_truth_from_spec(s) for s in self.pack.screws]
 
+    def parts_over_screw(self, screw_id: int, reach_m: float = 0.025, rays: int = 6) -> list[str]:
+        """Geoms met within ``reach_m`` (m) by rays cast up the screw's axis from 1 mm above its head top.
+
+        One ray on the axis and ``rays`` around it at 0.4 of the width across flats; the screw's own stud
+        is looked past. Names in the order met, each once; empty for a screw with nothing over it.
+        """
+        mj = self._mj
+        spec = _truth_from_spec(self.pack.screws[screw_id])
+        axis = spec.axis_base / np.linalg.norm(spec.axis_base)
+        e1 = np.cross(axis, [0.0, 0.0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(axis, e1)
+        offsets = [np.zeros(3)] + [
+            0.4 * spec.across_flats_m * (math.cos(a) * e1 + math.sin(a) * e2)
+            for a in np.arange(rays) * 2 * math.pi / rays
+        ]
+        own = f"s{screw_id}_"
+        met: list[str] = []
+        geom = np.array([-1], dtype=np.int32)
+        for offset in offsets:
+            start = (spec.head_top_base_m + 0.001 * axis + offset).astype(np.float64)
+            travelled = 0.0
+            while travelled < reach_m:
+                d = mj.mj_ray(self.model, self.data, start, axis.astype(np.float64), None, 1, -1, geom)
+                if d < 0 or travelled + d >= reach_m:
+                    break
+                name = mj.mj_id2name(self.model, mj.mjtObj.mjOBJ_GEOM, int(geom[0])) or f"geom{int(geom[0])}"
+                if not name.startswith(own):
+                    if name not in met:
+                        met.append(name)
+                    break
+                travelled += d + 1e-4
+                start = start + (d + 1e-4) * axis
+        return met
+
     def target_screws(self) -> list[int]:
         """Ids of all screws and nuts in the pack."""
         return [s.screw_id for s in self.pack.screws]
