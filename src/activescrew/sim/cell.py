@@ -578,10 +578,7 @@ class SimCell:
         """
         mj = self._mj
         spec = _truth_from_spec(self.pack.screws[screw_id])
-        axis = spec.axis_base / np.linalg.norm(spec.axis_base)
-        e1 = np.cross(axis, [0.0, 0.0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(axis, e1)
+        e1, e2, axis = _frame_along(spec.axis_base).T
         offsets = [np.zeros(3)] + [
             0.4 * spec.across_flats_m * (math.cos(a) * e1 + math.sin(a) * e2)
             for a in np.arange(rays) * 2 * math.pi / rays
