@@ -38,7 +38,9 @@ def _isolate(out_dir: Path) -> bool:
     # isolate DDS further: own domain, UDP only (no shared-memory segments in /dev/shm, which every
     # namespace shares); the subnet range, since LOCALHOST makes rmw_fastrtps add shared memory to UDP
     # whatever FASTDDS_BUILTIN_TRANSPORTS says, and here the only subnet is loopback
-    os.environ["ROS_DOMAIN_ID"] = str(random.Random().randint(1, 100))
+    # a domain no earlier process left shared-memory segments for (a killed participant leaves its own)
+    free = [d for d in range(1, 101) if not _domain_shm_segments(d)]
+    os.environ["ROS_DOMAIN_ID"] = str(random.Random().choice(free or list(range(1, 101))))
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
     os.environ["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
     os.environ["ROS_LOG_DIR"] = str(out_dir / "ros_log")
@@ -57,9 +59,10 @@ class NoBoxes:
         return self
 
 
-def _domain_shm_segments() -> list[str]:
-    """Fast DDS shared-memory port segments in /dev/shm whose port lies in this domain's range."""
-    first = 7400 + 250 * int(os.environ["ROS_DOMAIN_ID"])  # the RTPS port base and domain gain
+def _domain_shm_segments(domain: int | None = None) -> list[str]:
+    """Fast DDS shared-memory port segments in /dev/shm whose port lies in ``domain``'s range (default: ours)."""
+    domain = int(os.environ["ROS_DOMAIN_ID"]) if domain is None else domain
+    first = 7400 + 250 * domain  # the RTPS port base and domain gain
     ports = (re.fullmatch(r"fastdds_port(\d+)", name) for name in os.listdir("/dev/shm"))
     return sorted(m.group(0) for m in ports if m and first <= int(m.group(1)) < first + 250)
 
