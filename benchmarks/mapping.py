@@ -29,10 +29,17 @@ TARGETS = {"recall": 0.99, "precision": 0.99, "median_position_error_mm": 1.5, "
 
 def run_pack(
     seed: int, weights: str | None, conf: float, config: Any, refiner: Any, flip_tta: bool = False,
-    box_from_view: bool = False, verifier: Any = None,
+    box_from_view: bool = False, verifier: Any = None, stages: int = 1,
 ) -> dict[str, Any]:
-    """Map simulated pack ``seed`` with ``config`` (a MapConfig) and score it against the truth."""
-    from activescrew.mapping.simulation import covered_screws, map_simulated_pack, score_map, screws_in_sight
+    """Map simulated pack ``seed`` with ``config`` (a MapConfig) and score it against the truth; with
+    ``stages`` > 1 in stages, the parts whose fasteners the map holds taken off between them."""
+    from activescrew.mapping.simulation import (
+        covered_screws,
+        map_simulated_pack,
+        map_simulated_pack_in_stages,
+        score_map,
+        screws_in_sight,
+    )
     from activescrew.sim import SimCell
 
     t0 = time.perf_counter()
@@ -56,12 +63,22 @@ def run_pack(
 
             extent = sim_overview_extent(cell)
             patches = patches_from_box(extent.lo_m, extent.hi_m)
-        result, truth = map_simulated_pack(
-            cell, detector, config,
-            box_refiner=refiner, patches=patches,
-        )
-        wall_s = time.perf_counter() - t0
-        truth = score_map(cell, result.screws, in_sight=screws_in_sight(cell), covered=covered_screws(cell))
+        if stages > 1:
+            covered = covered_screws(cell)  # before any part comes off; rays only, the arm stays
+            result, truth = map_simulated_pack_in_stages(
+                cell, detector, config, box_refiner=refiner, patches=patches, max_stages=stages
+            )
+            wall_s = time.perf_counter() - t0
+            with SimCell(seed) as untouched:  # in sight of the pack as it was, every part on it
+                in_sight = screws_in_sight(untouched)
+        else:
+            result, truth = map_simulated_pack(
+                cell, detector, config,
+                box_refiner=refiner, patches=patches,
+            )
+            wall_s = time.perf_counter() - t0
+            in_sight, covered = screws_in_sight(cell), covered_screws(cell)
+        truth = score_map(cell, result.screws, in_sight=in_sight, covered=covered)
     cycle = result.cycle()
     return {
         "seed": seed,
@@ -79,6 +96,7 @@ def run_pack(
         "missed_surfaces": truth["missed_surfaces"],
         "cycle": cycle,
         "skipped_viewpoints": len(result.skipped_viewpoints),
+        "stages": result.to_json().get("stages", []),
     }
 
 
@@ -124,6 +142,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pack-box-from-view", action="store_true",
                         help="plan over the faces of the pack box measured from an overview frame 1 m above the "
                              "pack (`map --pack-box view`), not over the pack's true surfaces")
+    parser.add_argument("--stages", type=int, default=1, metavar="N",
+                        help="map in up to N stages: after each map the busbars, brackets and covers whose "
+                             "fasteners it holds come off and what they covered is mapped again (default 1: "
+                             "one map of the pack as it stands, the issue's figure)")
     parser.add_argument("--threads", type=int,
                         help="torch CPU threads (default: torch's); maps differ in detail between thread counts")
     add_strategy_options(parser)  # `map`'s, with its defaults
@@ -138,6 +160,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--packs must be >= 1, got {args.packs}")
     if not 0.0 <= args.conf <= 1.0:
         parser.error(f"--conf must be in [0, 1], got {args.conf}")
+    if args.stages < 1:
+        parser.error(f"--stages must be at least 1, got {args.stages}")
+    if args.stages > 1 and args.pack_box_from_view:
+        parser.error("--stages needs the pack's true surfaces to plan the later stages, not --pack-box-from-view")
     if args.threads is not None and args.threads < 1:
         parser.error(f"--threads must be at least 1, got {args.threads}")
     config = strategy_config(args)
@@ -165,11 +191,12 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(args.packs):
         row = run_pack(
             args.first_seed + i, args.weights, args.conf, config, refiner, args.flip_tta, args.pack_box_from_view,
-            verifier,
+            verifier, args.stages,
         )
         rows.append(row)
         print(
-            f"pack {row['seed']}: {row['map_screws']}/{row['truth_screws']} screws, {row['wall_s']} s wall",
+            f"pack {row['seed']}: {row['map_screws']}/{row['truth_screws']} screws, {row['wall_s']} s wall"
+            + "".join(f"; stage {st['stage']}: {st['screws']} screws, {st['views']} views" for st in row["stages"]),
             file=sys.stderr,
         )
 
@@ -182,7 +209,9 @@ def main(argv: list[str] | None = None) -> int:
         f"heads under their first plane {'placed on the plane behind' if config.plane_behind else 'left there'}, "
         f"confirmation views <= {config.confirm.views}, detection verifier: {verifier_label}, "
         f"zoomed tiles in {', '.join(config.tiled_phases) if config.tiled_phases and args.weights else 'no'} views, "
-        f"{torch.get_num_threads()} torch threads; "
+        f"{torch.get_num_threads()} torch threads, "
+        + ("one map of the pack as it stands; " if args.stages == 1
+           else f"up to {args.stages} stages, fastened parts taken off between them; ")
         + ", ".join(f"{k} {v}" for k, v in packages.items()) + "\n"
     )
     print(
@@ -263,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
                         "look_past_views": config.look_past_views, "occluded_box_fit": config.occluded_box_fit,
                         "plane_behind": config.plane_behind, "confirm_views": config.confirm.views,
                         "gap_views": config.pattern.views, "tiled_phases": list(config.tiled_phases),
-                        "verifier": verifier_label,
+                        "verifier": verifier_label, "stages": args.stages,
                         "rows": rows, "summary": summary}, indent=1)
         )
     return 0

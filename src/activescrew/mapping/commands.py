@@ -34,6 +34,11 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
         help="one base position (default) or plan mobile-base positions for large packs",
     )
     parser.add_argument("--seed", type=int, default=0, help="simulated pack (0)")
+    parser.add_argument("--stages", type=int, default=1, metavar="N",
+                        help="simulation: map in up to N stages; after each map the busbars, brackets and covers "
+                             "whose fasteners it holds within 5 mm come off, and what they covered is mapped "
+                             "again (default 1: one map of the pack as it stands). On the real cell take the "
+                             "parts off and run `map` again")
     parser.add_argument("--no-revisit", action="store_true", help="do not revisit screws seen only obliquely")
     add_strategy_options(parser)
     parser.add_argument("--plan-only", action="store_true",
@@ -255,7 +260,7 @@ def _summary(result: Any, truth: dict[str, Any] | None, label: str) -> None:
         print(f"stopped early: {result.stopped}")
     for line in result.skipped_viewpoints:
         print(f"  skipped {line}")
-    rows = [
+    rows: list[tuple[str, Any]] = [
         ("screws mapped", len(result.screws)),
         (
             "views (scan / look-past / pattern-gap / confirmation)",
@@ -269,6 +274,9 @@ def _summary(result: Any, truth: dict[str, Any] | None, label: str) -> None:
         ("perception (s)", ", ".join(f"{k} {v}" for k, v in cycle["perception_s"].items())),
         ("unscrewing path (m)", cycle["tool_path_m"]),
     ]
+    for later, removed in enumerate(result.removed_parts, start=2):
+        added = sum(stage == later for stage in result.stage_of_screw)
+        rows.append((f"stage {later}: screws added (after taking off)", f"{added} ({', '.join(removed)})"))
     if truth is not None:
         rows += [
             ("recall / precision (same class within 5 mm)", f"{truth['recall']} / {truth['precision']}"),
@@ -294,6 +302,16 @@ def run_map(args: argparse.Namespace) -> int:
     check_output_paths(json_out=args.json_out, report=args.report)
     if args.plan_only and args.record:
         raise SystemExit("--record: --plan-only captures no views to record")
+    if args.stages < 1:
+        raise SystemExit(f"--stages must be at least 1, got {args.stages}")
+    if args.stages > 1 and args.plan_only:
+        raise SystemExit("--stages: --plan-only plans the first stage only; the later ones depend on its map")
+    if args.stages > 1 and args.sim and args.pack_box is not None:
+        raise SystemExit("--stages plans the later stages over the surfaces the removed parts covered: it needs "
+                         "the pack's true surfaces, not --pack-box")
+    if args.stages > 1 and not args.sim:
+        raise SystemExit("--stages exists only in simulation: on the real cell take the parts off and run `map` "
+                         "again for the next stage")
     config = strategy_config(args, MapConfig(revisit=not args.no_revisit))
     config = replace(config, loop=replace(config.loop, refine_boxes=not args.no_box_refinement))
     if args.sim:
@@ -306,7 +324,7 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
 
     from activescrew.active.commands import load_box_refiner
     from activescrew.mapping.plan import patches_from_box, patches_from_pack
-    from activescrew.mapping.simulation import map_simulated_pack
+    from activescrew.mapping.simulation import map_simulated_pack, map_simulated_pack_in_stages
     from activescrew.sim import SimCell
 
     if args.base_positions != "one":
@@ -337,9 +355,15 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
             detector, label = with_verifier(args, *load_detector(args.weights, args.conf, args.flip_tta))
             label += _tiles_label(config)
         refiner, _ = load_box_refiner(args)
-        result, truth = map_simulated_pack(
-            cell, detector, config, progress=print, box_refiner=refiner, patches=patches
-        )
+        if args.stages > 1:
+            result, truth = map_simulated_pack_in_stages(
+                cell, detector, config, progress=print, box_refiner=refiner, patches=patches,
+                max_stages=args.stages,
+            )
+        else:
+            result, truth = map_simulated_pack(
+                cell, detector, config, progress=print, box_refiner=refiner, patches=patches
+            )
         truth_positions = np.array([s.position_base_m for s in cell.screws])
     payload = result.to_json()
     payload["detector"] = label

@@ -13,7 +13,8 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -198,6 +199,18 @@ def oblique_top_centre(fit: Any, box: Any, intrinsics: Any, centre_height: float
     return np.asarray(mid + n * (1.0 - centre_height) * h, dtype=float)
 
 
+def _on_patch(point_m: FloatArray, patch: Any, margin_m: float) -> bool:
+    """True when ``point_m`` (m) lies within ``margin_m`` of the patch's plane and rectangle."""
+    rel = np.asarray(point_m, dtype=float) - patch.centre_m
+    y_axis = np.cross(patch.normal, patch.x_axis)
+    hx, hy = patch.half_extent_m
+    return (
+        abs(float(rel @ patch.normal)) <= margin_m
+        and abs(float(rel @ patch.x_axis)) <= hx + margin_m
+        and abs(float(rel @ y_axis)) <= hy + margin_m
+    )
+
+
 def _roll(angle_deg: float) -> FloatArray:
     a = np.radians(angle_deg)
     T = np.eye(4)
@@ -275,6 +288,11 @@ class MapResult:
     # A stopped run's map holds what was seen until then
     stopped: str | None = None
     gap_views: int = 0  # views at gaps in the screw patterns, after the look-past views
+    # a map made in stages (mapping.stages): each screw's stage (1, 2, ...), and the parts taken off
+    # before each later stage; both empty for a map of one stage
+    stage_of_screw: list[int] = field(default_factory=list)
+    removed_parts: list[list[str]] = field(default_factory=list)
+    stage_cycle_s: list[float] = field(default_factory=list)  # each stage's own cycle time, s
 
     @property
     def cycle_time_s(self) -> float:
@@ -318,7 +336,21 @@ class MapResult:
                     "order": int(rank[i]),
                 }
             )
+            if self.stage_of_screw:
+                screws[-1]["stage"] = int(self.stage_of_screw[i])
         out: dict[str, Any] = {"screws": screws, "cycle": self.cycle()}
+        if self.stage_of_screw:
+            out["stages"] = [
+                {
+                    "stage": k + 1,
+                    "removed_before": [] if k == 0 else list(self.removed_parts[k - 1]),
+                    "screws": sum(st == k + 1 for st in self.stage_of_screw),
+                    "views": sum(v.get("stage") == k + 1 for v in self.views),
+                    "views_by_phase": dict(Counter(v["phase"] for v in self.views if v.get("stage") == k + 1)),
+                    "cycle_s": round(self.stage_cycle_s[k], 3) if k < len(self.stage_cycle_s) else None,
+                }
+                for k in range(len(self.removed_parts) + 1)
+            ]
         if self.stopped is not None:
             out["stopped"] = self.stopped
         return out
@@ -339,7 +371,10 @@ class PackMapper:
     """Runs a ScanPlan with the active loop and fuses every detection into a screw map.
 
     ``change_base(index, T_ref_base)`` is called before the viewpoints of base position ``index > 0``
-    and returns True once the robot stands there; without it those viewpoints are skipped.
+    and returns True once the robot stands there; without it those viewpoints are skipped. ``known``:
+    screws an earlier stage mapped (``mapping.stages``); they get no active loop or confirmation view
+    here, and the pattern gaps are looked for with them in the patterns. The map holds only what this
+    run sees.
     """
 
     def __init__(
@@ -354,6 +389,7 @@ class PackMapper:
         reachable: Reachable | None = None,
         progress: Callable[[str], None] | None = None,
         box_refiner: BoxRefiner | None = None,
+        known: Sequence[FusedScrew] = (),
     ) -> None:
         self.detector = detector
         self.config = config or MapConfig()
@@ -378,7 +414,8 @@ class PackMapper:
         self.view_records: list[ViewRecord] = []
         self.views: list[dict[str, Any]] = []
         self.loops: list[dict[str, Any]] = []
-        self.attempted: list[FloatArray] = []
+        self.known = list(known)
+        self.attempted: list[FloatArray] = [s.position_base_m.copy() for s in self.known]
         self.perception_ms = {"capture": 0.0, "detect": 0.0, "localise": 0.0, "fusion": 0.0, "planning": 0.0}
         self.T_ref_base = np.eye(4)
         self._base_index = 0
@@ -550,13 +587,15 @@ class PackMapper:
         if not self.view_records:
             return 0
         t0 = time.perf_counter()
-        screws = self._fuse()
+        screws = self._fuse() + self.known
         positions = np.array([s.position_base_m for s in screws]).reshape(-1, 3)
         axes = np.array([s.axis_base for s in screws]).reshape(-1, 3)
         cloud = occluder_cloud(self.view_records, cfg.coverage.cloud_voxel_m)
         gaps = [g for g in pattern_gaps(positions, axes, [s.class_name for s in screws], cfg.pattern)
                 if supported(g, cloud, cfg.pattern) and looks_hidden(g, cloud, cfg.pattern)
                 and one_surface(g, positions, cloud, cfg.pattern)]
+        if self.known:  # a later stage looks only at the surfaces it was planned over
+            gaps = [g for g in gaps if any(_on_patch(g.position_m, tile, 0.01) for tile in self.plan.tiles)]
         here = transform_points(self.T_ref_base, self.meter.camera_pose()[:3, 3])
         gaps.sort(key=lambda g: float(np.linalg.norm(g.position_m - here)))
         floor_z = self._floor_z()
@@ -619,7 +658,11 @@ class PackMapper:
             self.view_records,
             self.set_aside,
         )
-        candidates = self._nearest_first(confirmation_candidates(unfiltered, self._fuse(), cfg.confirm))
+        candidates = self._nearest_first(
+            [c for c in confirmation_candidates(unfiltered, self._fuse(), cfg.confirm)
+             if not any(float(np.linalg.norm(c.position_base_m - k.position_base_m)) < cfg.attempted_radius_m
+                        for k in self.known)]
+        )
         floor_z = self._floor_z()
         self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
         for screw in candidates:

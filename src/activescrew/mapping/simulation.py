@@ -206,9 +206,10 @@ def map_simulated_pack(
     progress: Any = None,
     box_refiner: BoxRefiner | None = None,
     patches: list[SurfacePatch] | None = None,
+    known: list[FusedScrew] | None = None,
 ) -> tuple[MapResult, dict[str, Any]]:
     """Plan (over ``patches``, default the pack's true surfaces), scan and fuse the cell's pack;
-    returns the map and its ``truth`` block."""
+    returns the map and its ``truth`` block. ``known``: screws earlier stages mapped (``PackMapper``)."""
     cfg = config or MapConfig()
     import time
 
@@ -225,7 +226,83 @@ def map_simulated_pack(
         reachable=sim_reachability(cell),
         progress=progress,
         box_refiner=box_refiner,
+        known=known or (),
     )
     mapper.perception_ms["planning"] += planning_ms
     result = mapper.run()
     return result, score_map(cell, result.screws)
+
+
+def entries_for_fasteners(
+    cell: Any, screw_ids: list[int], screws: list[FusedScrew], radius_m: float = MATCH_RADIUS_M
+) -> list[FusedScrew] | None:
+    """For each truth fastener in ``screw_ids``, the nearest map entry of its class within ``radius_m`` (m):
+    where the map would put the tool to take it out; None when one of them has no such entry."""
+    truth = cell.screws
+    out = []
+    for j in screw_ids:
+        t = truth[j]
+        near = [(float(np.linalg.norm(s.position_base_m - t.position_base_m)), k) for k, s in enumerate(screws)
+                if s.class_name == t.class_name]
+        d, k = min(near, default=(math.inf, -1))
+        if d > radius_m:
+            return None
+        out.append(screws[k])
+    return out
+
+
+def map_simulated_pack_in_stages(
+    cell: Any,
+    detector: ScrewDetector,
+    config: MapConfig | None = None,
+    progress: Any = None,
+    box_refiner: BoxRefiner | None = None,
+    patches: list[SurfacePatch] | None = None,
+    max_stages: int = 3,
+) -> tuple[MapResult, dict[str, Any]]:
+    """Map the cell's pack, take off every removable part (``SimCell.removable_parts``) whose fasteners
+    the map holds within 5 mm (``entries_for_fasteners``: unscrewing works only where the map is right),
+    map what those parts covered (``stages.patches_under``), and repeat until no part comes off or
+    ``max_stages`` maps are made; returns the combined map (``stages.combine_stages``) and its ``truth``
+    block against every screw of the pack. The cell is left with the parts removed
+    (``cell.removed_parts``).
+    """
+    from activescrew.mapping.stages import combine_stages, empty_stage, patches_under
+
+    if max_stages < 1:
+        raise ValueError(f"max_stages must be at least 1, got {max_stages}")
+    cfg = config or MapConfig()
+    say = progress or (lambda message: None)
+    surfaces = patches_from_pack(cell.pack) if patches is None else list(patches)
+    covered = covered_screws(cell)
+    result, _ = map_simulated_pack(cell, detector, cfg, progress, box_refiner, surfaces)
+    results: list[MapResult] = [result]
+    removed: list[list[str]] = []
+    unscrewed: list[list[FusedScrew]] = []
+    while len(results) < max_stages and results[-1].stopped is None:
+        so_far = combine_stages(
+            results, removed, cfg.fusion.associate_radius_m, cfg.turn_cost_m_per_rad, unscrewed
+        )
+        taken: dict[str, list[FusedScrew]] = {}
+        for name, held in cell.removable_parts().items():
+            entries = entries_for_fasteners(cell, held, so_far.screws) if held else None
+            if entries is not None:
+                taken[name] = entries
+        off = list(taken)
+        if not off:
+            break
+        corners = {name: cell.part_corners_base(name) for name in off}
+        for name in off:
+            cell.remove_part(name)
+        surfaces = [p for p in surfaces if p.name not in cell.removed_parts]
+        uncovered = [q for name in off for q in patches_under(corners[name], surfaces, name)]
+        removed.append(off)
+        unscrewed.append([s for name in off for s in taken[name]])
+        say(f"stage {len(results) + 1}: took off {', '.join(off)}; mapping {len(uncovered)} uncovered patches")
+        if not uncovered:
+            results.append(empty_stage(results[-1].plan))
+            continue
+        result, _ = map_simulated_pack(cell, detector, cfg, progress, box_refiner, uncovered, so_far.screws)
+        results.append(result)
+    combined = combine_stages(results, removed, cfg.fusion.associate_radius_m, cfg.turn_cost_m_per_rad, unscrewed)
+    return combined, score_map(cell, combined.screws, covered=covered)

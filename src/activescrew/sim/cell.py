@@ -51,6 +51,7 @@ log = logging.getLogger(__name__)
 _ZFAR_M = 10.0
 _EXTENT = 2.0
 _HIDDEN_GROUP = 4  # arm and camera housing: collision only, never in the camera image
+_REMOVED_DROP_M = 50.0  # a removed part goes this far down: beyond the camera's far plane from anywhere the arm reaches
 # Oblique start views hold the arm elbow-up, as an operator jogs a UR over a table: the elbow at
 # least this far above the shoulder, m. Without it the sampler accepted IK branches whose upper arm
 # lay level a few cm above the pack, from where no move toward the pack is free of collisions.
@@ -352,6 +353,7 @@ class SimCell:
         self._frame_index = 0
         self._last_truth: list[ScrewTruth] = []
         self._last_noiseless: NDArray[np.float32] | None = None
+        self.removed_parts: list[str] = []  # parts taken out with remove_part, in that order
         self.arm = SimArm(self, self._home_joints())
         self.camera = SimCamera(self)
         self._mj.mj_kinematics(self.model, self.data)
@@ -601,6 +603,48 @@ class SimCell:
                 travelled += d + 1e-4
                 start = start + (d + 1e-4) * axis
         return met
+
+    def removable_parts(self) -> dict[str, list[int]]:
+        """Parts still in the cell that come off once their fasteners are out (busbars, the tilted
+        bracket, the HV cover): name (their screw-bearing surface) -> ids of the screws and nuts holding it."""
+        held: dict[str, list[int]] = {name: [] for name in self.pack.removable_parts if name not in self.removed_parts}
+        for spec in self.pack.screws:
+            if spec.surface_name in held:
+                held[spec.surface_name].append(spec.screw_id)
+        return held
+
+    def part_corners_base(self, name: str) -> FloatArray:
+        """[8 k, 3] corners of the bounding boxes of the part's k geoms where they are now, base frame, m."""
+        mj, m, d = self._mj, self.model, self.data
+        if name not in self.pack.removable_parts:
+            raise ValueError(f"part {name!r} is not a removable part of this pack "
+                             f"({sorted(self.pack.removable_parts)})")
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+        out = []
+        for geom_name in self.pack.removable_parts[name]:
+            g = mj.mj_name2id(m, mj.mjtObj.mjOBJ_GEOM, geom_name)
+            local = m.geom_aabb[g, :3] + signs * m.geom_aabb[g, 3:]  # [8, 3]
+            out.append(local @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g])
+        return np.concatenate(out)
+
+    def remove_part(self, name: str) -> list[int]:
+        """Take a part and the fasteners holding it out of the cell, as a disassembly step would; returns
+        the fasteners' ids. Renders, rays and collision checks no longer meet them (they are moved far below
+        the floor); ``screws`` still lists the fasteners, so a map can be scored against the whole pack."""
+        held = self.removable_parts()
+        if name not in held:
+            state = "already removed" if name in self.removed_parts else "not a removable part of this pack"
+            raise ValueError(f"part {name!r}: {state} (removable now: {sorted(held)})")
+        mj, m = self._mj, self.model
+        geoms = list(self.pack.removable_parts[name])
+        for screw_id in held[name]:
+            geoms += self.pack.screws[screw_id].geom_names
+        for geom_name in geoms:
+            m.geom_pos[mj.mj_name2id(m, mj.mjtObj.mjOBJ_GEOM, geom_name), 2] -= _REMOVED_DROP_M
+        self.removed_parts.append(name)
+        mj.mj_kinematics(m, self.data)
+        self._init_collision_spheres()
+        return held[name]
 
     def target_screws(self) -> list[int]:
         """Ids of all screws and nuts in the pack."""

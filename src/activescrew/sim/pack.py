@@ -106,6 +106,9 @@ class PackScene:
     surfaces: list[Surface] = field(default_factory=list)
     geom_material: dict[str, str] = field(default_factory=dict)  # geom name -> material name
     collidable: list[str] = field(default_factory=list)  # geoms the arm must not touch
+    # parts lying over other surfaces that come off once their fasteners are out (busbars, the tilted
+    # bracket, the HV cover): screw-bearing surface name -> the part's geoms (its fasteners not included)
+    removable_parts: dict[str, tuple[str, ...]] = field(default_factory=dict)
     bounds_min: FloatArray = field(default_factory=lambda: np.full(3, np.inf))
     bounds_max: FloatArray = field(default_factory=lambda: np.full(3, -np.inf))
 
@@ -326,7 +329,7 @@ class PackBuilder:
         return name
 
     def label(self, kind: str, T_surface: FloatArray, centre_xy: tuple[float, float], width: float,
-              yaw: float = 0.0) -> None:
+              yaw: float = 0.0) -> str:
         img = label_image(self.rng, kind)
         height = width * img.shape[0] / img.shape[1]
         tex = self._name("labeltex")
@@ -343,6 +346,7 @@ class PackBuilder:
             f' quat="{_fmt(quat_from_matrix(R))}" material="{tex}_mat" contype="0" conaffinity="0" group="0"/>'
         )
         self.scene.geom_material[name] = "label"
+        return name
 
     def textured_plane(self, name: str, image_rgb: NDArray[np.uint8], size_m: tuple[float, float],
                        T: FloatArray) -> None:
@@ -564,9 +568,10 @@ def generate_pack(rng: np.random.Generator, centre_xy: tuple[float, float] = (0.
             # standoffs under the bar ends
             for pe in (p0, p1):
                 b.cylinder("standoff", pe, pe + np.array([0, 0, 0.008 + 0.001]), 0.011, "black_plastic")
-            b.box("busbar", centre, np.array([0.016, ln, bar_t / 2]), R, "copper")
+            bar = b.box("busbar", centre, np.array([0.016, ln, bar_t / 2]), R, "copper")
             surf = _surface(b, f"busbar_{len(b.scene.surfaces)}", frame(R, centre + z_axis * bar_t / 2),
                             (0.016, ln), "tilted" if abs(tilt) > math.radians(4) else "horizontal")
+            b.scene.removable_parts[surf.name] = (bar,)
             ends = float(np.linalg.norm(d)) / 2
             for yy in (-ends, ends):
                 b.fastener(surf, (0.0, yy), "hex_nut", nut_size, b.finish_for("copper"), washer=rng.random() < 0.5)
@@ -583,9 +588,10 @@ def generate_pack(rng: np.random.Generator, centre_xy: tuple[float, float] = (0.
     b.box("bracket_support", Tt[:3, 3] + np.array([0, 0, (lift + 0.03) / 2]),
           np.array([plate_half[0] * 0.8, 0.012, (lift + 0.03) / 2]), I3, "steel_dark")
     bracket_mat = str(rng.choice(["steel_dark", "aluminium", "orange_hv"]))
-    b.box("tilted_bracket", centre, plate_half, R, bracket_mat)
+    plate = b.box("tilted_bracket", centre, plate_half, R, bracket_mat)
     surf = _surface(b, "tilted_bracket", frame(R, centre + R[:, 2] * plate_half[2]),
                     (plate_half[0], plate_half[1]), "tilted")
+    b.scene.removable_parts[surf.name] = (plate,)
     b.row(surf, bracket_mat, "hex_screw", str(rng.choice(["M5", "M6", "M8"])), along=0,
           pitch=float(rng.uniform(0.035, 0.05)), margin=0.015, offset=float(rng.uniform(-0.015, 0.015)))
     # an orange HV cover on another module
@@ -594,14 +600,16 @@ def generate_pack(rng: np.random.Generator, centre_xy: tuple[float, float] = (0.
         hx, hy = top.half_extent_m[0] * 0.5, top.half_extent_m[1] * 0.35
         hz = float(rng.uniform(0.01, 0.025))
         c = top.T_base_surface[:3, 3] + np.array([0.0, 0.0, hz])
-        b.box("hv_cover", c, np.array([hx, hy, hz]), I3, "orange_hv")
+        cover = b.box("hv_cover", c, np.array([hx, hy, hz]), I3, "orange_hv")
         surf = _surface(b, "hv_cover", frame(I3, c + [0, 0, hz]), (hx, hy), "horizontal")
         finish = b.finish_for("orange_hv")
         for xy in ((-hx + 0.012, -hy + 0.012), (hx - 0.012, hy - 0.012), (-hx + 0.012, hy - 0.012),
                    (hx - 0.012, -hy + 0.012)):
             b.fastener(surf, xy, "hex_screw", "M5", finish, washer=False)
+        cover_geoms: tuple[str, ...] = (cover,)
         if rng.random() < 0.7:
-            b.label("warning", surf.T_base_surface, (0.0, 0.0), min(0.07, 1.4 * hx))
+            cover_geoms += (b.label("warning", surf.T_base_surface, (0.0, 0.0), min(0.07, 1.4 * hx)),)
+        b.scene.removable_parts[surf.name] = cover_geoms
     # cables draped over the modules
     top_heights = [s.T_base_surface[2, 3] for s, _ in tops]
     for _ in range(int(rng.integers(1, 4))):
