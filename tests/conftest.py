@@ -58,3 +58,15 @@ def netns_problem() -> str | None:
     if probe.returncode != 0:
         return f"cannot make a network namespace (unshare -n; needs root): {probe.stderr.strip()}"
     return None
+
+
+@pytest.fixture
+def mapping_benchmark():
+    """benchmarks/mapping.py loaded as a module, to call its ``main`` with ``run_pack`` replaced."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("mapping_benchmark", REPO / "benchmarks" / "mapping.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -158,15 +158,8 @@ def test_the_strategy_options_default_to_the_map_config_and_set_its_fields():
     assert replace(config.confirm, views=default.confirm.views) == default.confirm
 
 
-def test_the_mapping_benchmark_takes_the_maps_strategy_options(monkeypatch):
-    import importlib.util
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "mapping.py"
-    spec = importlib.util.spec_from_file_location("mapping_benchmark", script)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+def test_the_mapping_benchmark_takes_the_maps_strategy_options(mapping_benchmark, monkeypatch):
+    module = mapping_benchmark
     seen = []
 
     class Stop(Exception):

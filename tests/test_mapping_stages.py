@@ -276,15 +276,8 @@ def test_bad_stage_options_are_refused_before_anything_moves(args, message):
         main(["map", *args])
 
 
-def test_the_mapping_benchmark_maps_in_the_stages_asked_for(monkeypatch, capsys):
-    import importlib.util
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "mapping.py"
-    spec = importlib.util.spec_from_file_location("mapping_benchmark_stages", script)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+def test_the_mapping_benchmark_maps_in_the_stages_asked_for(mapping_benchmark, monkeypatch, capsys):
+    module = mapping_benchmark
     seen = []
 
     class Stop(Exception):
