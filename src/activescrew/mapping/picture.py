@@ -65,7 +65,8 @@ def draw_map(
     title: str = "screw map",
     truth_positions_m: np.ndarray | None = None,
 ) -> Path:
-    """Write the picture to ``path``: surfaces grey, screws by class, axes, path in visiting order (mm)."""
+    """Write the picture to ``path``: surfaces grey, screws by class (a square around those a later stage
+    found), axes, path in visiting order (mm)."""
     fig, ax = _figure()
     _draw_surfaces(ax, patches)
     screws = result.screws
@@ -79,6 +80,10 @@ def draw_map(
             if sel:
                 ax.scatter(p[sel, 0], p[sel, 1], p[sel, 2], s=18, c=colour, label=cls, depthshade=False)
         ax.quiver(p[:, 0], p[:, 1], p[:, 2], a[:, 0], a[:, 1], a[:, 2], length=25, color="k", linewidth=0.6)
+        later = [i for i, stage in enumerate(getattr(result, "stage_of_screw", [])) if stage > 1]
+        if later:  # a map made in stages: the screws found once parts were off
+            ax.scatter(p[later, 0], p[later, 1], p[later, 2], s=70, marker="s", facecolors="none",
+                       edgecolors="k", label="found after parts came off", depthshade=False)
         route = p[result.order]
         ax.plot(
             route[:, 0], route[:, 1], route[:, 2], color="tab:red", linewidth=1.0, label="unscrewing order"
