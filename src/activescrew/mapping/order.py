@@ -38,6 +38,15 @@ def path_cost(order: list[int], cost: FloatArray) -> float:
     return float(sum(cost[order[k], order[k + 1]] for k in range(len(order) - 1)))
 
 
+def tour_length_and_cost(
+    positions_m: ArrayLike, axes: ArrayLike, order: list[int], turn_cost_m_per_rad: float = DEFAULT_TURN_COST_M_PER_RAD
+) -> tuple[float, float]:
+    """Length (m) and cost (``cost_matrix``'s, m-equivalent) of the open path visiting ``order`` in turn."""
+    p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+    length = float(sum(np.linalg.norm(p[order[k + 1]] - p[order[k]]) for k in range(len(order) - 1)))
+    return length, path_cost(order, cost_matrix(p, axes, turn_cost_m_per_rad))
+
+
 def nearest_neighbour(cost: FloatArray, start: int = 0) -> list[int]:
     """Greedy open path from ``start``: always go to the cheapest unvisited screw."""
     n = len(cost)

@@ -94,6 +94,18 @@ class SurfacePatch:
             [self.centre_m + sx * hx * self.x_axis + sy * hy * y for sx in (-1, 1) for sy in (-1, 1)]
         )
 
+    def local_coordinates(self, points_m: ArrayLike) -> FloatArray:
+        """[N, 3] points (m) in the patch's frame: along x_axis, along normal x x_axis, and the height
+        in front of its plane, m."""
+        rel = np.asarray(points_m, dtype=float).reshape(-1, 3) - self.centre_m
+        return rel @ np.column_stack([self.x_axis, np.cross(self.normal, self.x_axis), self.normal])
+
+    def contains(self, point_m: ArrayLike, margin_m: float = 0.0) -> bool:
+        """True when ``point_m`` (m) lies within ``margin_m`` (m) of the patch's plane and rectangle."""
+        u, v, h = self.local_coordinates(point_m)[0]
+        hx, hy = self.half_extent_m
+        return abs(h) <= margin_m and abs(u) <= hx + margin_m and abs(v) <= hy + margin_m
+
     def tiles(self, tile_m: float) -> list[SurfacePatch]:
         """The patch cut into pieces no longer than ``tile_m`` per side."""
         y = np.cross(self.normal, self.x_axis)

@@ -68,7 +68,7 @@ from activescrew.mapping.coverage import (
     update_coverage,
 )
 from activescrew.mapping.fusion import FusedScrew, FusionConfig, Observation, ViewRecord, fuse
-from activescrew.mapping.order import cost_matrix, path_cost, plan_order
+from activescrew.mapping.order import plan_order, tour_length_and_cost
 from activescrew.mapping.pattern import (
     PatternConfig,
     gap_view,
@@ -197,18 +197,6 @@ def oblique_top_centre(fit: Any, box: Any, intrinsics: Any, centre_height: float
     h = fit.head_height_m
     mid = ray * (fit.plane.offset_m + centre_height * h) / along
     return np.asarray(mid + n * (1.0 - centre_height) * h, dtype=float)
-
-
-def _on_patch(point_m: FloatArray, patch: Any, margin_m: float) -> bool:
-    """True when ``point_m`` (m) lies within ``margin_m`` of the patch's plane and rectangle."""
-    rel = np.asarray(point_m, dtype=float) - patch.centre_m
-    y_axis = np.cross(patch.normal, patch.x_axis)
-    hx, hy = patch.half_extent_m
-    return (
-        abs(float(rel @ patch.normal)) <= margin_m
-        and abs(float(rel @ patch.x_axis)) <= hx + margin_m
-        and abs(float(rel @ y_axis)) <= hy + margin_m
-    )
 
 
 def _roll(angle_deg: float) -> FloatArray:
@@ -504,10 +492,7 @@ class PackMapper:
         positions = np.array([s.position_base_m for s in screws]).reshape(-1, 3)
         axes = np.array([s.axis_base for s in screws]).reshape(-1, 3)
         order = plan_order(positions, axes, here, cfg.turn_cost_m_per_rad)
-        cost = cost_matrix(positions, axes, cfg.turn_cost_m_per_rad) if len(screws) else np.zeros((0, 0))
-        length = float(
-            sum(np.linalg.norm(positions[order[k + 1]] - positions[order[k]]) for k in range(len(order) - 1))
-        )
+        length, tour_cost = tour_length_and_cost(positions, axes, order, cfg.turn_cost_m_per_rad)
         self.perception_ms["planning"] += 1000 * (time.perf_counter() - t0)
         return MapResult(
             screws=screws,
@@ -525,7 +510,7 @@ class PackMapper:
             confirmation_views=confirm,
             unresolved=[i for i, s in enumerate(screws) if s.needs_revisit],
             tool_path_m=length,
-            tool_path_cost=path_cost(order, cost) if len(screws) else 0.0,
+            tool_path_cost=tour_cost,
             stopped=stopped,
             gap_views=progress.gap,
         )
@@ -595,7 +580,7 @@ class PackMapper:
                 if supported(g, cloud, cfg.pattern) and looks_hidden(g, cloud, cfg.pattern)
                 and one_surface(g, positions, cloud, cfg.pattern)]
         if self.known:  # a later stage looks only at the surfaces it was planned over
-            gaps = [g for g in gaps if any(_on_patch(g.position_m, tile, 0.01) for tile in self.plan.tiles)]
+            gaps = [g for g in gaps if any(tile.contains(g.position_m, 0.01) for tile in self.plan.tiles)]
         here = transform_points(self.T_ref_base, self.meter.camera_pose()[:3, 3])
         gaps.sort(key=lambda g: float(np.linalg.norm(g.position_m - here)))
         floor_z = self._floor_z()

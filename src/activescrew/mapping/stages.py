@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from activescrew.mapping.fusion import FusedScrew
-from activescrew.mapping.order import cost_matrix, path_cost, plan_order
+from activescrew.mapping.order import plan_order, tour_length_and_cost
 from activescrew.mapping.plan import ScanPlan, SurfacePatch
 from activescrew.mapping.scan import MapResult
 
@@ -42,17 +42,15 @@ def patches_under(
         raise ValueError(f"part {part_name!r}: corners must be a non-empty [N, 3] array of finite numbers (m)")
     out = []
     for patch in patches:
-        y_axis = np.cross(patch.normal, patch.x_axis)
-        rel = corners - patch.centre_m  # [N, 3]
-        height = rel @ patch.normal  # [N] in front of the patch plane, m
+        u, v, height = patch.local_coordinates(corners).T  # [N] each, m
         if height.max() <= 0.0 or height.min() > max_gap_m:
             continue
-        u, v = rel @ patch.x_axis, rel @ y_axis
         hx, hy = patch.half_extent_m
         lo_u, hi_u = max(-hx, float(u.min()) - margin_m), min(hx, float(u.max()) + margin_m)
         lo_v, hi_v = max(-hy, float(v.min()) - margin_m), min(hy, float(v.max()) + margin_m)
         if hi_u - lo_u < 2 * min_half_extent_m or hi_v - lo_v < 2 * min_half_extent_m:
             continue
+        y_axis = np.cross(patch.normal, patch.x_axis)
         centre = patch.centre_m + patch.x_axis * (lo_u + hi_u) / 2 + y_axis * (lo_v + hi_v) / 2
         out.append(
             SurfacePatch(
@@ -183,10 +181,9 @@ def combine_stages(
             order += [start + k for k in plan_order(positions, axes, here, turn_cost_m_per_rad)]
         if result.stopped is not None and stopped is None:
             stopped = f"stage {stage}: {result.stopped}"
-    positions = np.array([s.position_base_m for s in screws]).reshape(-1, 3)
-    axes = np.array([s.axis_base for s in screws]).reshape(-1, 3)
-    cost = cost_matrix(positions, axes, turn_cost_m_per_rad) if screws else np.zeros((0, 0))
-    length = float(sum(np.linalg.norm(positions[order[k + 1]] - positions[order[k]]) for k in range(len(order) - 1)))
+    length, tour_cost = tour_length_and_cost(
+        [s.position_base_m for s in screws], [s.axis_base for s in screws], order, turn_cost_m_per_rad
+    )
     return MapResult(
         screws=screws,
         order=order,
@@ -203,7 +200,7 @@ def combine_stages(
         confirmation_views=confirm,
         unresolved=unresolved,
         tool_path_m=length,
-        tool_path_cost=path_cost(order, cost) if screws else 0.0,
+        tool_path_cost=tour_cost,
         stopped=stopped,
         gap_views=gap,
         stage_of_screw=stage_of,
