@@ -40,12 +40,16 @@ def test_map_json_has_the_issue_keys_and_a_valid_order(mapped):
     screws = doc["screws"]
     assert screws
     for s in screws:
-        assert set(s) == {"id", "class", "position_base_m", "axis_base", "confidence", "views", "order"}
+        # the issue's keys, and whether the screw was seen in an aligned view
+        assert set(s) == {"id", "class", "position_base_m", "axis_base", "confidence", "views", "order", "aligned"}
+        assert isinstance(s["aligned"], bool)
         assert s["class"] in ("hex_screw", "hex_nut")
         assert abs(np.linalg.norm(s["axis_base"]) - 1) < 1e-4
         assert 0 < s["confidence"] <= 1 and s["views"] >= 1
     assert sorted(s["order"] for s in screws) == list(range(len(screws)))
     assert {"total_s", "per_screw_s", "motion_s", "perception_s"} <= set(doc["cycle"])
+    assert sum(doc["cycle"]["views_by_phase"].values()) == doc["cycle"]["views"]
+    assert doc["cycle"]["unresolved"] == sum(not s["aligned"] for s in screws)
     assert doc["cycle_time_s"] > 0
     assert set(doc["truth"]) >= {"recall", "precision", "median_position_error_mm", "median_axis_error_deg"}
     assert (folder / "report" / "map.png").stat().st_size > 10_000

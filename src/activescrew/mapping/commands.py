@@ -38,7 +38,22 @@ def configure_map(parser: argparse.ArgumentParser) -> None:
                         help="simulation: map in up to N stages; after each map the busbars, brackets and covers "
                              "whose fasteners it holds within 5 mm come off, and what they covered is mapped "
                              "again (default 1: one map of the pack as it stands). On the real cell take the "
-                             "parts off and run `map` again")
+                             "parts off and run `map --previous` for each later stage")
+    parser.add_argument(
+        "--previous", metavar="MAP_JSON",
+        help="map the next stage after the map in this file (an earlier `map --json`, or a report's map.json, "
+             "made in the same base frame), once parts have come off: its screws get no active loop again, this "
+             "run adds only screws that no earlier entry lies within 10 mm of and that sit on no earlier "
+             "entry's seat (15 mm of its axis), and the map written holds both, the earlier screws first in the "
+             "order and each screw with its stage",
+    )
+    parser.add_argument(
+        "--taken-off", metavar="PARTS",
+        help="with --previous: the parts taken off since that map, a comma list. Real cell: names for the "
+             "record (map.json's stages[].removed_before). Simulation: the removable parts the cell takes off "
+             "before mapping (e.g. busbar_0; a wrong name lists them), and without --pack-box the plan covers "
+             "only the surfaces they covered",
+    )
     parser.add_argument("--no-revisit", action="store_true", help="do not revisit screws seen only obliquely")
     add_strategy_options(parser)
     parser.add_argument("--plan-only", action="store_true",
@@ -276,7 +291,8 @@ def _summary(result: Any, truth: dict[str, Any] | None, label: str) -> None:
     ]
     for later, removed in enumerate(result.removed_parts, start=2):
         added = sum(stage == later for stage in result.stage_of_screw)
-        rows.append((f"stage {later}: screws added (after taking off)", f"{added} ({', '.join(removed)})"))
+        rows.append((f"stage {later}: screws added (after taking off)",
+                     f"{added} ({', '.join(removed) or 'parts not named'})"))
     if truth is not None:
         rows += [
             ("recall / precision (same class within 5 mm)", f"{truth['recall']} / {truth['precision']}"),
@@ -310,21 +326,85 @@ def run_map(args: argparse.Namespace) -> int:
         raise SystemExit("--stages plans the later stages over the surfaces the removed parts covered: it needs "
                          "the pack's true surfaces, not --pack-box")
     if args.stages > 1 and not args.sim:
-        raise SystemExit("--stages exists only in simulation: on the real cell take the parts off and run `map` "
-                         "again for the next stage")
+        raise SystemExit("--stages exists only in simulation: on the real cell take the parts off and run "
+                         "`map --previous MAP_JSON` for the next stage")
+    previous = _read_previous(args)
     config = strategy_config(args, MapConfig(revisit=not args.no_revisit))
     config = replace(config, loop=replace(config.loop, refine_boxes=not args.no_box_refinement))
     if args.sim:
-        return _run_sim(args, config)
-    return _run_real(args, config)
+        return _run_sim(args, config, previous)
+    return _run_real(args, config, previous)
 
 
-def _run_sim(args: argparse.Namespace, config: Any) -> int:
+def _taken_off(args: argparse.Namespace) -> list[str]:
+    return [name.strip() for name in (args.taken_off or "").split(",") if name.strip()]
+
+
+def _read_previous(args: argparse.Namespace) -> dict[str, Any] | None:
+    """The --previous map, checked (SystemExit naming what is wrong), before anything connects or moves."""
+    from activescrew.mapping.stages import read_map_json
+
+    if args.taken_off is not None and not args.previous:
+        raise SystemExit("--taken-off names the parts taken off since the --previous map: give --previous too")
+    if args.taken_off is not None and not _taken_off(args):
+        raise SystemExit(f"--taken-off {args.taken_off!r}: no part named")
+    if not args.previous:
+        return None
+    if args.stages > 1:
+        raise SystemExit("--previous maps the one stage after that map: leave out --stages")
+    try:
+        previous = read_map_json(args.previous)
+    except ValueError as exc:
+        raise SystemExit(f"--previous: {exc}") from None
+    if previous.get("stopped"):
+        print(f"warning: the --previous map stopped early ({previous['stopped']}): it may lack screws that "
+              "this stage will not look for under the parts still on")
+    return previous
+
+
+def _join_previous(result: Any, previous: dict[str, Any] | None, taken_off: list[str], config: Any) -> Any:
+    from activescrew.mapping.stages import join_to_previous
+
+    if previous is None:
+        return result
+    return join_to_previous(previous, result, taken_off, config.fusion.associate_radius_m, config.turn_cost_m_per_rad)
+
+
+def _take_off_in_sim(cell: Any, names: list[str], previous: dict[str, Any], seed: int) -> list[Any]:
+    """--taken-off in simulation: take the parts off the cell; returns the surface pieces they covered.
+    SystemExit naming a part the pack does not have (or has no more)."""
+    from activescrew.mapping.plan import patches_from_pack
+    from activescrew.mapping.simulation import entries_for_fasteners
+    from activescrew.mapping.stages import patches_under, screws_from_json
+
+    held = cell.removable_parts()
+    wrong = [name for name in names if name not in held]
+    if wrong:
+        raise SystemExit(f"--taken-off: {', '.join(wrong)}: not a removable part of simulated pack {seed} "
+                         f"(its removable parts: {', '.join(sorted(held))})")
+    earlier = screws_from_json(previous)
+    corners = {name: cell.part_corners_base(name) for name in names}
+    for name in names:
+        if held[name] and entries_for_fasteners(cell, held[name], earlier) is None:
+            print(f"warning: the --previous map lacks a fastener of {name} (same class within 5 mm); "
+                  "the simulated cell takes the part off all the same")
+        cell.remove_part(name)
+    surfaces = [p for p in patches_from_pack(cell.pack) if p.name not in cell.removed_parts]
+    return [q for name in names for q in patches_under(corners[name], surfaces, name)]
+
+
+def _run_sim(args: argparse.Namespace, config: Any, previous: dict[str, Any] | None = None) -> int:
     import numpy as np
 
     from activescrew.active.commands import load_box_refiner
     from activescrew.mapping.plan import patches_from_box, patches_from_pack
-    from activescrew.mapping.simulation import map_simulated_pack, map_simulated_pack_in_stages
+    from activescrew.mapping.simulation import (
+        covered_screws,
+        map_simulated_pack,
+        map_simulated_pack_in_stages,
+        score_map,
+    )
+    from activescrew.mapping.stages import screws_from_json
     from activescrew.sim import SimCell
 
     if args.base_positions != "one":
@@ -336,9 +416,20 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
 
     with SimCell(args.seed) as cell:
         cell.camera = recorded(cell.camera, args.record, cell.arm, cell)
+        covered = covered_screws(cell)  # before any part comes off: the truth block is about the whole pack
+        uncovered = None
+        if previous is not None and args.taken_off:
+            uncovered = _take_off_in_sim(cell, _taken_off(args), previous, args.seed)
         if args.pack_box == "view":
             box = _box_from_sim_overview(cell, args.overview_height)
-        patches = patches_from_pack(cell.pack) if box is None else patches_from_box(*box)
+        if box is not None:
+            patches = patches_from_box(*box)
+        elif uncovered is not None:
+            if not uncovered:
+                raise SystemExit(f"--taken-off: {args.taken_off} covered no surface of the pack: nothing to map")
+            patches = uncovered
+        else:
+            patches = [p for p in patches_from_pack(cell.pack) if p.name not in cell.removed_parts]
         if args.plan_only:
             from activescrew.mapping.simulation import plan_for_cell
 
@@ -361,16 +452,22 @@ def _run_sim(args: argparse.Namespace, config: Any) -> int:
                 max_stages=args.stages,
             )
         else:
+            known = [] if previous is None else screws_from_json(previous)
             result, truth = map_simulated_pack(
-                cell, detector, config, progress=print, box_refiner=refiner, patches=patches
+                cell, detector, config, progress=print, box_refiner=refiner, patches=patches, known=known
             )
+            if previous is not None:
+                result = _join_previous(result, previous, _taken_off(args), config)
+                truth = score_map(cell, result.screws, covered=covered)
         truth_positions = np.array([s.position_base_m for s in cell.screws])
+        pack_surfaces = [p for p in patches_from_pack(cell.pack) if p.name not in cell.removed_parts]
     payload = result.to_json()
     payload["detector"] = label
     payload["truth"] = truth
     payload["cycle_time_s"] = round(result.cycle_time_s, 3)
     _summary(result, truth, label)
-    _outputs(args, payload, result, patches, f"screw map, simulated pack {args.seed}", truth_positions)
+    drawn = patches if previous is None else pack_surfaces  # a later stage: the whole pack as it is now
+    _outputs(args, payload, result, drawn, f"screw map, simulated pack {args.seed}", truth_positions)
     return _exit_status(result)
 
 
@@ -436,7 +533,7 @@ def _ask_operator(index: int, T_ref_base: Any) -> bool:
     return answer.strip().lower() == "yes"
 
 
-def _run_real(args: argparse.Namespace, config: Any) -> int:
+def _run_real(args: argparse.Namespace, config: Any, previous: dict[str, Any] | None = None) -> int:
     if not args.host or not args.camera:
         raise SystemExit(
             "--robot ur needs --host ADDRESS and --camera realsense (there is no default robot address)"
@@ -453,6 +550,7 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
     from activescrew.hardware.realsense import RealSenseCamera, RealSenseConfig
     from activescrew.mapping.plan import ik_reachability, patches_from_box, plan_scan, straight_path_reachability
     from activescrew.mapping.scan import PackMapper
+    from activescrew.mapping.stages import screws_from_json
 
     limits = load_limits(args.limits)
     print(limits.describe())
@@ -494,7 +592,9 @@ def _run_real(args: argparse.Namespace, config: Any) -> int:
             change_base=_ask_operator,
             progress=print,
             box_refiner=refiner,
+            known=[] if previous is None else screws_from_json(previous),
         ).run()
+    result = _join_previous(result, previous, _taken_off(args), config)
     payload = result.to_json()
     payload["detector"] = label
     _summary(result, None, label)

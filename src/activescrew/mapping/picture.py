@@ -98,7 +98,8 @@ def draw_map(
         ("gap", "tab:olive", "pattern-gap views"),
         ("confirm", "tab:brown", "confirmation views"),
     ):
-        views = [np.array(v["T_ref_camera"])[:3, 3] * 1000 for v in result.views if v["phase"] == phase]
+        views = [np.array(v["T_ref_camera"])[:3, 3] * 1000 for v in result.views
+                 if v["phase"] == phase and "T_ref_camera" in v]  # an earlier map's views (--previous) have no pose
         if views:
             v = np.array(views)
             ax.scatter(v[:, 0], v[:, 1], v[:, 2], s=12, marker="^", c=colour, label=label)

@@ -297,6 +297,7 @@ class MapResult:
             "motion_at_ur10e_top_speed_s": {k: round(v, 3) for k, v in self.full_speed_motion_s.items()},
             "perception_s": {k: round(v / 1000, 3) for k, v in self.perception_ms.items()},
             "views": len(self.views),
+            "views_by_phase": dict(Counter(v["phase"] for v in self.views)),
             "scan_views": sum(v["phase"] == "scan" for v in self.views),
             "active_loops": len(self.loops),
             "converged_loops": sum(r["outcome"] == "converged" for r in self.loops),
@@ -322,6 +323,7 @@ class MapResult:
                     "confidence": round(float(s.confidence), 4),
                     "views": int(s.views),
                     "order": int(rank[i]),
+                    "aligned": bool(s.aligned),
                 }
             )
             if self.stage_of_screw:

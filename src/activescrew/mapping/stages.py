@@ -11,7 +11,11 @@ unscrewing order.
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -116,7 +120,9 @@ def combine_stages(
     seat_radius_m: float = 0.015,
 ) -> MapResult:
     """One map from the maps of successive stages (``removed_parts[k]``: the parts taken off before stage
-    ``k + 2``; ``unscrewed[k]``: the map entries of their fasteners, taken out then). A later stage adds
+    ``k + 2``; ``unscrewed[k]``: the map entries of their fasteners, taken out then). The first map may
+    itself be made in stages (``read_map``: an earlier map.json); the later ones are numbered on from
+    its last stage, and ``removed_parts`` and ``unscrewed`` then list only what came off after it. A later stage adds
     only screws no earlier entry lies within ``radius_m`` of (m) and none on the seat of a fastener
     taken out before it (``new_entries``); the unscrewing order is stage by stage, each stage's screws
     from where the previous ones end. Motion and perception times are summed per phase; views and active
@@ -135,12 +141,13 @@ def combine_stages(
             f"fasteners, got {len(unscrewed)}"
         )
     first = results[0]
+    first_stages = len(first.removed_parts) + 1  # the first map may itself be one made in stages
     screws = list(first.screws)
-    stage_of = [1] * len(screws)
+    stage_of = list(first.stage_of_screw) or [1] * len(screws)
     order = list(first.order)
     observations = list(first.observations)
-    views = [dict(v, stage=1) for v in first.views]
-    loops = [dict(r, stage=1) for r in first.loops]
+    views = [{"stage": 1, **v} for v in first.views]
+    loops = [{"stage": 1, **r} for r in first.loops]
     motion = dict(first.motion_s)
     full_speed = dict(first.full_speed_motion_s)
     perception = dict(first.perception_ms)
@@ -150,7 +157,7 @@ def combine_stages(
         first.flagged_for_revisit, first.look_past_views, first.confirmation_views, first.gap_views
     )
     stopped = first.stopped
-    for stage, result in enumerate(results[1:], start=2):
+    for stage, result in enumerate(results[1:], start=first_stages + 1):
         offset = len(views)
         observations += [dataclasses.replace(o, view_id=o.view_id + offset) for o in result.observations]
         views += [dict(v, id=v["id"] + offset, stage=stage) for v in result.views]
@@ -164,7 +171,7 @@ def combine_stages(
         look_past += result.look_past_views
         confirm += result.confirmation_views
         gap += result.gap_views
-        seats = [s for taken in unscrewed[: stage - 1] for s in taken]
+        seats = [s for taken in unscrewed[: stage - first_stages] for s in taken]
         added = new_entries(screws, result.screws, radius_m, seats, seat_radius_m)
         start = len(screws)
         for i in added:
@@ -204,6 +211,170 @@ def combine_stages(
         stopped=stopped,
         gap_views=gap,
         stage_of_screw=stage_of,
-        removed_parts=[list(p) for p in removed_parts],
-        stage_cycle_s=[r.cycle_time_s for r in results],
+        removed_parts=[*first.removed_parts, *(list(p) for p in removed_parts)],
+        stage_cycle_s=(list(first.stage_cycle_s) or [first.cycle_time_s]) + [r.cycle_time_s for r in results[1:]],
+    )
+
+
+def _numbers(value: Any, where: str, count: int) -> list[float]:
+    if (not isinstance(value, list) or len(value) != count
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
+        raise ValueError(f"{where}: expected {count} finite numbers, got {value!r}")
+    return [float(v) for v in value]
+
+
+def _count(value: Any, where: str, least: int = 0) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value < least:
+        raise ValueError(f"{where}: expected a whole number of at least {least}, got {value!r}")
+    return value
+
+
+def _seconds(block: Any, where: str) -> dict[str, float]:
+    """A ``{phase: seconds}`` block of map.json's cycle; {} when absent."""
+    if block is None:
+        return {}
+    if not isinstance(block, dict) or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0 for v in block.values()
+    ):
+        raise ValueError(f"{where}: expected {{phase: seconds}} with finite seconds >= 0, got {block!r}")
+    return {str(k): float(v) for k, v in block.items()}
+
+
+def read_map_json(path: str | Path) -> dict[str, Any]:
+    """Read and check a map.json that `activescrew map` wrote (``--json``, or ``--report``'s map.json), to
+    map a later stage after it; ValueError naming the file and the field that is wrong. Entries removed by
+    hand are fine (ids and order positions may then have gaps); the order positions must stay distinct."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot be read ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not JSON (line {exc.lineno}: {exc.msg})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("screws"), list):
+        raise ValueError(f"{path}: not a map.json of `activescrew map` (no 'screws' list)")
+    orders: set[int] = set()
+    for i, screw in enumerate(doc["screws"]):
+        where = f"{path}: screws[{i}]"
+        if not isinstance(screw, dict):
+            raise ValueError(f"{where}: expected an object, got {screw!r}")
+        missing = [k for k in ("class", "position_base_m", "axis_base", "order") if k not in screw]
+        if missing:
+            raise ValueError(f"{where}: missing {', '.join(missing)}")
+        if not isinstance(screw["class"], str) or not screw["class"]:
+            raise ValueError(f"{where}.class: expected a class name, got {screw['class']!r}")
+        _numbers(screw["position_base_m"], f"{where}.position_base_m (m, base frame)", 3)
+        axis = _numbers(screw["axis_base"], f"{where}.axis_base", 3)
+        if abs(math.hypot(*axis) - 1.0) > 1e-3:
+            raise ValueError(f"{where}.axis_base: expected a unit vector, got {axis} (length {math.hypot(*axis):.4f})")
+        confidence = screw.get("confidence", 1.0)
+        if not isinstance(confidence, (int, float)) or isinstance(confidence, bool) or not 0.0 <= confidence <= 1.0:
+            raise ValueError(f"{where}.confidence: expected a number in [0, 1], got {confidence!r}")
+        _count(screw.get("views", 0), f"{where}.views")
+        _count(screw.get("stage", 1), f"{where}.stage", 1)
+        if not isinstance(screw.get("aligned", True), bool):
+            raise ValueError(f"{where}.aligned: expected true or false, got {screw['aligned']!r}")
+        order = _count(screw["order"], f"{where}.order")
+        if order in orders:
+            raise ValueError(f"{where}.order: {order} is also another screw's place in the order")
+        orders.add(order)
+    cycle = doc.get("cycle", {})
+    if not isinstance(cycle, dict):
+        raise ValueError(f"{path}: cycle: expected an object, got {cycle!r}")
+    for key in ("motion_s", "motion_at_ur10e_top_speed_s", "perception_s"):
+        _seconds(cycle.get(key), f"{path}: cycle.{key}")
+    stages = doc.get("stages", [])
+    if not isinstance(stages, list) or not all(isinstance(st, dict) for st in stages):
+        raise ValueError(f"{path}: stages: expected a list of stage objects, got {stages!r}")
+    last = max((s.get("stage", 1) for s in doc["screws"]), default=1)
+    if last > max(len(stages), 1):
+        raise ValueError(f"{path}: a screw of stage {last}, but the stages block lists {len(stages)} stages")
+    for k, st in enumerate(stages):
+        parts = st.get("removed_before", [])
+        if not isinstance(parts, list) or not all(isinstance(p, str) for p in parts):
+            raise ValueError(f"{path}: stages[{k}].removed_before: expected a list of part names, got {parts!r}")
+    return doc
+
+
+def screws_from_json(doc: dict[str, Any]) -> list[FusedScrew]:
+    """The entries of a ``read_map_json`` document in file order (no observations: map.json holds none)."""
+    return [
+        FusedScrew(
+            position_base_m=np.array(s["position_base_m"], dtype=float),
+            axis_base=np.array(s["axis_base"], dtype=float) / np.linalg.norm(s["axis_base"]),
+            class_name=s["class"],
+            confidence=float(s.get("confidence", 1.0)),
+            views=int(s.get("views", 0)),
+            sigma_m=math.nan,
+            best_view_angle_deg=math.nan,
+            aligned=bool(s.get("aligned", True)),
+        )
+        for s in doc["screws"]
+    ]
+
+
+def map_from_json(doc: dict[str, Any], plan: ScanPlan, source: str = "previous map") -> MapResult:
+    """The map of a ``read_map_json`` document as a ``MapResult`` to join later stages to
+    (``combine_stages``): its screws (no observations: map.json holds none), order, stages and cycle
+    figures. Its views and active loops are rows that carry only their phase and stage (from ``source``),
+    and ``plan`` stands in for its plan."""
+    rows = sorted(enumerate(doc["screws"]), key=lambda item: item[1]["order"])
+    screws = screws_from_json(doc)
+    stage_of = [int(s.get("stage", 1)) for s in doc["screws"]]
+    cycle = doc.get("cycle", {})
+    stages = doc.get("stages", [])
+    if stages:
+        views_by_stage = [(k + 1, st.get("views_by_phase") or {"earlier": st.get("views", 0)})
+                          for k, st in enumerate(stages)]
+    else:
+        views_by_stage = [(1, cycle.get("views_by_phase") or {"earlier": cycle.get("views", 0)})]
+    views = [{"id": 0, "phase": str(phase), "stage": stage, "from": source}
+             for stage, by_phase in views_by_stage for phase, n in by_phase.items() for _ in range(int(n))]
+    for i, v in enumerate(views):
+        v["id"] = i
+    converged = int(cycle.get("converged_loops", 0))
+    loops = [{"phase": "earlier", "outcome": "converged" if k < converged else "not converged", "from": source}
+             for k in range(int(cycle.get("active_loops", 0)))]
+    perception = _seconds(cycle.get("perception_s"), "cycle.perception_s")
+    return MapResult(
+        screws=screws,
+        order=[i for i, _ in rows],
+        plan=plan,
+        observations=[],
+        views=views,
+        loops=loops,
+        motion_s=_seconds(cycle.get("motion_s"), "cycle.motion_s"),
+        full_speed_motion_s=_seconds(cycle.get("motion_at_ur10e_top_speed_s"), "cycle.motion_at_ur10e_top_speed_s"),
+        perception_ms={k: 1000 * v for k, v in perception.items()},
+        skipped_viewpoints=[],
+        flagged_for_revisit=int(cycle.get("flagged_for_revisit", 0)),
+        look_past_views=int(cycle.get("look_past_views", 0)),
+        confirmation_views=int(cycle.get("confirmation_views", 0)),
+        unresolved=[i for i, s in enumerate(screws) if not s.aligned],
+        tool_path_m=float(cycle.get("tool_path_m", 0.0)),
+        tool_path_cost=0.0,
+        stopped=doc.get("stopped"),
+        gap_views=int(cycle.get("gap_views", 0)),
+        stage_of_screw=stage_of if stages else [],
+        removed_parts=[list(st.get("removed_before", [])) for st in stages[1:]],
+        stage_cycle_s=[float(st.get("cycle_s") or 0.0) for st in stages],
+    )
+
+
+def join_to_previous(
+    previous: dict[str, Any],
+    result: MapResult,
+    taken_off: Sequence[str],
+    radius_m: float,
+    turn_cost_m_per_rad: float,
+    seat_radius_m: float = 0.015,
+) -> MapResult:
+    """``result``, a map made after the parts ``taken_off`` came off, joined to the earlier map
+    ``previous`` (``read_map_json``) as its next stage (``combine_stages``). Every earlier entry counts
+    as a fastener that may have been taken out: nothing is added on its seat (``on_a_seat``)."""
+    earlier = map_from_json(previous, result.plan)
+    return combine_stages(
+        [earlier, result], [list(taken_off)], radius_m, turn_cost_m_per_rad, [earlier.screws], seat_radius_m
     )
