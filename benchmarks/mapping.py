@@ -19,6 +19,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -138,6 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--weights", help="detector checkpoint; default: the simulator-truth detector double")
     parser.add_argument("--conf", type=float, default=0.25, help="detector confidence threshold (0.25)")
     parser.add_argument("--box-refiner", help="box-refiner checkpoint or 'depth' (default: the shipped refiner)")
+    parser.add_argument("--no-box-refinement", action="store_true",
+                        help="keep the detector's boxes in the aligned views (`map --no-box-refinement`)")
     parser.add_argument("--flip-tta", action="store_true", help="also detect in the mirrored frame (map default: off)")
     parser.add_argument("--pack-box-from-view", action="store_true",
                         help="plan over the faces of the pack box measured from an overview frame 1 m above the "
@@ -166,12 +169,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--stages needs the pack's true surfaces to plan the later stages, not --pack-box-from-view")
     if args.threads is not None and args.threads < 1:
         parser.error(f"--threads must be at least 1, got {args.threads}")
+    if args.no_box_refinement and args.box_refiner:
+        parser.error("--no-box-refinement and --box-refiner exclude each other")
     config = strategy_config(args)
+    config = replace(config, loop=replace(config.loop, refine_boxes=not args.no_box_refinement))
     import torch
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    args.no_box_refinement = False
     from activescrew.active.commands import load_box_refiner
 
     refiner, refiner_label = load_box_refiner(args)

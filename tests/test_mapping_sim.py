@@ -184,6 +184,28 @@ def test_the_mapping_benchmark_takes_the_maps_strategy_options(mapping_benchmark
         module.main(["--packs", "1", "--confirm-views", "-1"])
 
 
+def test_the_mapping_benchmark_can_map_without_box_refinement(mapping_benchmark, monkeypatch, capsys):
+    module = mapping_benchmark
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def run_pack(seed, weights, conf, config, refiner, *args, **kwargs):
+        seen.append((config.loop.refine_boxes, refiner))
+        raise Stop
+
+    monkeypatch.setattr(module, "run_pack", run_pack)
+    with pytest.raises(Stop):
+        module.main(["--packs", "1", "--no-box-refinement"])
+    with pytest.raises(Stop):
+        module.main(["--packs", "1"])
+    assert seen[0] == (False, None) and seen[1][0] is True and seen[1][1] is not None  # the shipped refiner
+    with pytest.raises(SystemExit):
+        module.main(["--packs", "1", "--no-box-refinement", "--box-refiner", "depth"])
+    assert "--no-box-refinement and --box-refiner exclude each other" in capsys.readouterr().err
+
+
 def test_screws_under_a_busbar_are_out_of_sight_and_scored_apart():
     from activescrew.mapping.simulation import covered_screws, score_map, screws_in_sight
     from activescrew.sim import SimCell
