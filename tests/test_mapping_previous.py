@@ -210,3 +210,16 @@ def test_bad_previous_options_are_refused_before_anything_moves(tmp_path, args, 
             for a in args]
     with pytest.raises(SystemExit, match=message):
         main(["map", "--sim", "--seed", str(PACK), "--truth-detector", *args])
+
+
+def test_a_previous_map_that_stopped_early_is_taken_with_a_warning(tmp_path, capsys):
+    from argparse import Namespace
+
+    from activescrew.mapping.commands import _read_previous
+
+    doc = dict(good_doc(), stopped="ArmError: UR arm halted: protective stop")
+    (tmp_path / "prev.json").write_text(json.dumps(doc))
+    args = Namespace(previous=str(tmp_path / "prev.json"), taken_off=None, stages=1)
+    assert _read_previous(args)["screws"] == doc["screws"]
+    assert "warning: the --previous map stopped early (ArmError: UR arm halted" in capsys.readouterr().out
+    assert _read_previous(Namespace(previous=None, taken_off=None, stages=1)) is None

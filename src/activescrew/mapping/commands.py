@@ -357,8 +357,8 @@ def _read_previous(args: argparse.Namespace) -> dict[str, Any] | None:
     except ValueError as exc:
         raise SystemExit(f"--previous: {exc}") from None
     if previous.get("stopped"):
-        print(f"warning: the --previous map stopped early ({previous['stopped']}): it may lack screws that "
-              "this stage will not look for under the parts still on")
+        print(f"warning: the --previous map stopped early ({previous['stopped']}): screws it did not reach "
+              "are mapped now only where this run's plan looks")
     return previous
 
 
