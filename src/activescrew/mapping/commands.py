@@ -370,19 +370,18 @@ def _join_previous(result: Any, previous: dict[str, Any] | None, taken_off: list
     return join_to_previous(previous, result, taken_off, config.fusion.associate_radius_m, config.turn_cost_m_per_rad)
 
 
-def _take_off_in_sim(cell: Any, names: list[str], previous: dict[str, Any], seed: int) -> list[Any]:
+def _take_off_in_sim(cell: Any, names: list[str], earlier: list[Any], seed: int) -> list[Any]:
     """--taken-off in simulation: take the parts off the cell; returns the surface pieces they covered.
-    SystemExit naming a part the pack does not have (or has no more)."""
+    ``earlier``: the --previous map's entries. SystemExit naming a part the pack does not have (or has no more)."""
     from activescrew.mapping.plan import patches_from_pack
     from activescrew.mapping.simulation import entries_for_fasteners
-    from activescrew.mapping.stages import patches_under, screws_from_json
+    from activescrew.mapping.stages import patches_under
 
     held = cell.removable_parts()
     wrong = [name for name in names if name not in held]
     if wrong:
         raise SystemExit(f"--taken-off: {', '.join(wrong)}: not a removable part of simulated pack {seed} "
                          f"(its removable parts: {', '.join(sorted(held))})")
-    earlier = screws_from_json(previous)
     corners = {name: cell.part_corners_base(name) for name in names}
     for name in names:
         if held[name] and entries_for_fasteners(cell, held[name], earlier) is None:
@@ -416,10 +415,12 @@ def _run_sim(args: argparse.Namespace, config: Any, previous: dict[str, Any] | N
 
     with SimCell(args.seed) as cell:
         cell.camera = recorded(cell.camera, args.record, cell.arm, cell)
-        covered = covered_screws(cell)  # before any part comes off: the truth block is about the whole pack
+        known = [] if previous is None else screws_from_json(previous)
+        # before any part comes off: a later stage's truth block is about the whole pack
+        covered = covered_screws(cell) if previous is not None else set()
         uncovered = None
         if previous is not None and args.taken_off:
-            uncovered = _take_off_in_sim(cell, _taken_off(args), previous, args.seed)
+            uncovered = _take_off_in_sim(cell, _taken_off(args), known, args.seed)
         if args.pack_box == "view":
             box = _box_from_sim_overview(cell, args.overview_height)
         if box is not None:
@@ -452,7 +453,6 @@ def _run_sim(args: argparse.Namespace, config: Any, previous: dict[str, Any] | N
                 max_stages=args.stages,
             )
         else:
-            known = [] if previous is None else screws_from_json(previous)
             result, truth = map_simulated_pack(
                 cell, detector, config, progress=print, box_refiner=refiner, patches=patches, known=known
             )
@@ -460,13 +460,14 @@ def _run_sim(args: argparse.Namespace, config: Any, previous: dict[str, Any] | N
                 result = _join_previous(result, previous, _taken_off(args), config)
                 truth = score_map(cell, result.screws, covered=covered)
         truth_positions = np.array([s.position_base_m for s in cell.screws])
-        pack_surfaces = [p for p in patches_from_pack(cell.pack) if p.name not in cell.removed_parts]
+        drawn = patches  # a later stage: the whole pack as it is now
+        if previous is not None:
+            drawn = [p for p in patches_from_pack(cell.pack) if p.name not in cell.removed_parts]
     payload = result.to_json()
     payload["detector"] = label
     payload["truth"] = truth
     payload["cycle_time_s"] = round(result.cycle_time_s, 3)
     _summary(result, truth, label)
-    drawn = patches if previous is None else pack_surfaces  # a later stage: the whole pack as it is now
     _outputs(args, payload, result, drawn, f"screw map, simulated pack {args.seed}", truth_positions)
     return _exit_status(result)
 

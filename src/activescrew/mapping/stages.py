@@ -330,10 +330,9 @@ def map_from_json(doc: dict[str, Any], plan: ScanPlan, source: str = "previous m
                           for k, st in enumerate(stages)]
     else:
         views_by_stage = [(1, cycle.get("views_by_phase") or {"earlier": cycle.get("views", 0)})]
-    views = [{"id": 0, "phase": str(phase), "stage": stage, "from": source}
-             for stage, by_phase in views_by_stage for phase, n in by_phase.items() for _ in range(int(n))]
-    for i, v in enumerate(views):
-        v["id"] = i
+    phases = [(stage, str(phase)) for stage, by_phase in views_by_stage for phase, n in by_phase.items()
+              for _ in range(int(n))]
+    views = [{"id": i, "phase": phase, "stage": stage, "from": source} for i, (stage, phase) in enumerate(phases)]
     converged = int(cycle.get("converged_loops", 0))
     loops = [{"phase": "earlier", "outcome": "converged" if k < converged else "not converged", "from": source}
              for k in range(int(cycle.get("active_loops", 0)))]
